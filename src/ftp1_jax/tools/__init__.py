@@ -1,1 +1,1 @@
-
+"""Command-line tools (parity checks against the reference fixtures, parameter counts)."""
