@@ -1,0 +1,52 @@
+"""Codec registration and the compressor configurations FTP-1 writes.
+
+FTP-1 registers imagecodecs' numcodecs codecs (``imagecodecs_jpegxl``, ``imagecodecs_jpeg2k``, ...) when its
+dataset module is imported; upstream ``imagecodecs.numcodecs.register_codecs()`` registers the same ids with
+identical decoders.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numcodecs
+
+# numcodecs Blosc, zstd, clevel 5, BITSHUFFLE: FTP-1's ``compressors="disk"`` (used by every parser).
+BLOSC_DISK: dict[str, Any] = {"id": "blosc", "cname": "zstd", "clevel": 5, "shuffle": 2, "blocksize": 0}
+# FTP-1's default for a key missing from a compressor dict.
+BLOSC_DEFAULT: dict[str, Any] = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 0, "blocksize": 0}
+# FTP-1's get_default_image_compressor(): JPEG XL effort 3, distance 0.3 (lossy), decodingspeed 1.
+JPEGXL: dict[str, Any] = {"id": "imagecodecs_jpegxl", "effort": 3, "distance": 0.3, "decodingspeed": 1}
+# Its fallback when libjxl is missing: JPEG 2000 level 50 (lossy).
+JPEG2K: dict[str, Any] = {"id": "imagecodecs_jpeg2k", "level": 50}
+
+IMAGE_CODECS: dict[str, dict[str, Any] | None] = {"jpegxl": JPEGXL, "jpeg2k": JPEG2K, "none": None}
+
+
+@functools.cache
+def register_image_codecs() -> None:
+    """Register imagecodecs' numcodecs ids (idempotent)."""
+    import imagecodecs.numcodecs
+
+    imagecodecs.numcodecs.register_codecs(verbose=False)
+
+
+@functools.lru_cache(maxsize=256)
+def _codec_from_items(items: tuple) -> numcodecs.abc.Codec:
+    return numcodecs.get_codec(dict(items))
+
+
+def get_codec(config: dict[str, Any]) -> numcodecs.abc.Codec:
+    """A numcodecs codec for a ``.zarray`` compressor/filter config (imagecodecs ids included)."""
+    if str(config.get("id", "")).startswith("imagecodecs_"):
+        register_image_codecs()
+    return _codec_from_items(tuple(sorted((k, _freeze(v)) for k, v in config.items())))
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, dict):
+        raise TypeError("nested dict in a codec config is not supported")
+    return value

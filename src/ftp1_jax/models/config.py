@@ -1,0 +1,186 @@
+"""Model configuration: one frozen dataclass for every variant, and named presets as TOML in ``configs/models/``.
+
+Variants are the same code with different parts switched on:
+
+| variant       | suffix (action expert input)        | time conditioning       | tactile                          |
+|---------------|-------------------------------------|-------------------------|----------------------------------|
+| ``pi0``       | state token + action tokens          | MLP mixed into tokens   | none                             |
+| ``pi05``      | action tokens                        | adaRMS (width W)        | none                             |
+| ``ftp1``      | action tokens                        | adaRMS [LN(state)|LN(t)] | tokens -> a tactile expert       |
+| ``tactile_vla``| action tokens                       | adaRMS [LN(state)|LN(t)] | tokens projected into the prefix |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import pathlib
+import tomllib
+from typing import Any
+
+from ftp1_jax.models import gemma
+from ftp1_jax.models import siglip
+
+VARIANTS = ("pi0", "pi05", "ftp1", "tactile_vla")
+CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "models"
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileSensorConfig:
+    """One tactile encoder: sensor name, type (image|matrix|state|binary) and per-area shape."""
+
+    sensor: str
+    type: str
+    shape: tuple[int, ...]
+
+    @property
+    def key(self) -> str:
+        """FTP-1's tokenizer key ``{sensor}_{type}_{d1}_{d2}...``."""
+        return f"{self.sensor}_{self.type}_{'_'.join(str(d) for d in self.shape)}"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to build a model. Geometry fields take a variant name or an explicit dict."""
+
+    variant: str = "pi05"
+    vlm_variant: Any = "gemma_2b"
+    action_expert_variant: Any = "gemma_300m"
+    tactile_expert_variant: Any = "gemma_small"
+    siglip_variant: str = "So400m/14"
+    siglip_overrides: dict = dataclasses.field(default_factory=dict)
+    image_size: int = 224
+    image_keys: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int | None = None
+    vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE
+    discrete_state_input: bool | None = None
+    state_dim: int | None = None
+    dtype: str = "bfloat16"
+    remat_policy: str = "nothing_saveable"
+    # Tactile (ftp1 / tactile_vla): the encoders, their token width (None -> tactile expert width, or the VLM width
+    # for tactile_vla) and the T3 image-encoder geometry.
+    tactile_sensors: tuple[TactileSensorConfig, ...] = ()
+    tactile_token_dim: int | None = None
+    t3: dict = dataclasses.field(
+        default_factory=lambda: {"width": 768, "num_heads": 12, "encoder_depth": 3, "trunk_depth": 9, "patch": 16}
+    )
+    fourier_dim: int = 8
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
+        sensors = tuple(
+            s if isinstance(s, TactileSensorConfig) else TactileSensorConfig(s["sensor"], s["type"], tuple(s["shape"]))
+            for s in self.tactile_sensors
+        )
+        object.__setattr__(self, "tactile_sensors", sensors)
+        object.__setattr__(self, "image_keys", tuple(self.image_keys))
+
+    # --- derived -------------------------------------------------------------------------------------------------
+    @property
+    def has_tactile(self) -> bool:
+        return self.variant in ("ftp1", "tactile_vla")
+
+    @property
+    def uses_adarms(self) -> bool:
+        return self.variant != "pi0"
+
+    @property
+    def proprio_in_adarms(self) -> bool:
+        """FTP-1's ``state_input_mode='adarms'``: a Fourier state encoder conditions the action expert."""
+        return self.variant in ("ftp1", "tactile_vla")
+
+    @property
+    def token_len(self) -> int:
+        if self.max_token_len is not None:
+            return self.max_token_len
+        return 48 if self.variant == "pi0" else 200
+
+    @property
+    def use_discrete_state(self) -> bool:
+        return self.variant == "pi05" if self.discrete_state_input is None else self.discrete_state_input
+
+    @property
+    def vlm(self) -> gemma.GemmaConfig:
+        return gemma.get_gemma_config(self.vlm_variant)
+
+    @property
+    def action_expert(self) -> gemma.GemmaConfig:
+        return gemma.get_gemma_config(self.action_expert_variant)
+
+    @property
+    def tactile_expert(self) -> gemma.GemmaConfig:
+        return gemma.get_gemma_config(self.tactile_expert_variant)
+
+    @property
+    def siglip(self) -> siglip.SiglipConfig:
+        return siglip.get_siglip_config(self.siglip_variant, image_size=self.image_size, **self.siglip_overrides)
+
+    @property
+    def adarms_cond_dim(self) -> int:
+        w = self.action_expert.width
+        return 2 * w if self.proprio_in_adarms else w
+
+    @property
+    def tactile_width(self) -> int:
+        if self.tactile_token_dim is not None:
+            return self.tactile_token_dim
+        return self.tactile_expert.width if self.variant == "ftp1" else self.vlm.width
+
+    def experts(self) -> list[gemma.ExpertSpec]:
+        """Expert streams in sequence order: [vlm, (tactile), action]."""
+        specs = [gemma.ExpertSpec("vlm", self.vlm)]
+        if self.variant == "ftp1":
+            specs.append(gemma.ExpertSpec("tactile", self.tactile_expert))
+        cond = self.adarms_cond_dim if self.uses_adarms else None
+        specs.append(gemma.ExpertSpec("action", self.action_expert, adarms_cond_dim=cond))
+        return specs
+
+    # --- construction --------------------------------------------------------------------------------------------
+    def create(self, rngs):
+        """Build the model (``nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))`` for an abstract one)."""
+        from ftp1_jax.models.vla import VLA
+
+        return VLA(self, rngs=rngs)
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """Build from a plain dict (e.g. a TOML table); unknown keys are an error naming them."""
+        d = dict(d)
+        base = d.pop("base", None)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown model config field(s) {unknown}; known fields: {sorted(names)}")
+        start = get_model_config(base) if base else cls()
+        return dataclasses.replace(start, **d)
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["tactile_sensors"] = [dict(sensor=s.sensor, type=s.type, shape=list(s.shape)) for s in self.tactile_sensors]
+        out["image_keys"] = list(self.image_keys)
+        return out
+
+
+def model_config_names() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def get_model_config(name: str) -> ModelConfig:
+    """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``)."""
+    path = CONFIG_DIR / f"{name}.toml"
+    if not path.exists():
+        names = model_config_names()
+        hint = difflib.get_close_matches(name, names, n=1)
+        raise ValueError(
+            f"no model config named {name!r} in {CONFIG_DIR}"
+            + (f"; did you mean {hint[0]!r}?" if hint else "")
+            + f" Known: {names}"
+        )
+    with path.open("rb") as f:
+        return ModelConfig.from_dict(tomllib.load(f))

@@ -1,0 +1,344 @@
+"""Multi-expert Gemma transformer in Flax NNX.
+
+N token streams ("experts") share one attention per layer: every expert projects its own tokens to q/k/v with its
+own weights, the streams are concatenated along the sequence, one softmax runs over everything (under a boolean
+mask built from an attention layout, see ``attention.py``), and the result is split back so that each expert applies
+its own output projection, norms and MLP. This is openpi's pi0 transformer (and FTP-1's three-expert variant) as one
+code path whose number of experts is a list length.
+
+Einsum axis letters (as openpi/big_vision use them):
+  B batch, T query length, S key/value length, N query heads, K key/value heads, G query heads per kv head,
+  H head dim, D width ("features"), F mlp hidden width, L layers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import einops
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from ftp1_jax.models.stacked import make_stacked
+from ftp1_jax.models.stacked import scan_stacked
+
+PALIGEMMA_VOCAB_SIZE = 257_152
+BIG_NEG = -2.3819763e38  # masked logit value used by openpi / gemma
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class GemmaConfig:
+    """Geometry of one expert. Experts sharing an attention must agree on depth, heads, kv heads and head_dim."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self) -> None:
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}")
+
+
+GEMMA_VARIANTS: dict[str, GemmaConfig] = {
+    "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+    "gemma_small": GemmaConfig(width=512, depth=18, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
+}
+
+
+def get_gemma_config(variant: str | GemmaConfig | dict) -> GemmaConfig:
+    """Resolve a variant name (``dummy``, ``gemma_small``, ``gemma_300m``, ``gemma_2b``) or an explicit geometry."""
+    if isinstance(variant, GemmaConfig):
+        return variant
+    if isinstance(variant, dict):
+        return GemmaConfig(**variant)
+    try:
+        return GEMMA_VARIANTS[variant]
+    except KeyError:
+        raise ValueError(f"unknown Gemma variant {variant!r}; expected one of {sorted(GEMMA_VARIANTS)}") from None
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ExpertSpec:
+    """One expert stream: a name (used in parameter paths), its geometry and its norm kind.
+
+    ``adarms_cond_dim`` set means every norm of this expert is adaptive (scale/shift/gate from a condition vector of
+    that width, zero-initialised), as pi0.5's and FTP-1's action expert; ``None`` means plain RMSNorm.
+    """
+
+    name: str
+    config: GemmaConfig
+    adarms_cond_dim: int | None = None
+
+
+class Einsum(nnx.Module):
+    """A weight ``w`` of a fixed shape applied with an einsum equation; computed in the input dtype."""
+
+    def __init__(self, shape: tuple[int, ...], init: nnx.Initializer, *, rngs: nnx.Rngs):
+        self.w = nnx.Param(init(rngs.params(), shape, jnp.float32))
+
+    def __call__(self, eqn: str, x: jax.Array) -> jax.Array:
+        return jnp.einsum(eqn, x, self.w[...].astype(x.dtype))
+
+
+class RMSNorm(nnx.Module):
+    """RMSNorm ``x * rsqrt(mean(x²) + 1e-6) * (1 + scale)`` in float32, or its adaptive form.
+
+    Adaptive (``cond_dim`` given): no scale; ``modulation`` (zero-init Linear cond_dim -> 3·D) gives (scale, shift,
+    gate); output ``x̂·(1 + scale) + shift`` and the gate for the residual branch.
+    """
+
+    def __init__(self, width: int, cond_dim: int | None, *, rngs: nnx.Rngs):
+        self.adaptive = cond_dim is not None
+        if self.adaptive:
+            self.modulation = nnx.Linear(
+                cond_dim, 3 * width, kernel_init=nnx.initializers.zeros, bias_init=nnx.initializers.zeros, rngs=rngs
+            )
+        else:
+            self.scale = nnx.Param(jnp.zeros((width,), jnp.float32))
+
+    def __call__(self, x: jax.Array, cond: jax.Array | None) -> tuple[jax.Array, jax.Array | None]:
+        """x: [B, T, D]; cond: [B, C] or None. Returns (normed [B, T, D] in x.dtype, gate [B, 1, D] or None)."""
+        dtype = x.dtype
+        var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
+        normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
+        if not self.adaptive:
+            return (normed * (1 + self.scale[...])).astype(dtype), None
+        if cond is None:
+            raise ValueError("adaptive RMSNorm needs a condition vector (adarms_cond) for this expert; got None")
+        kernel = self.modulation.kernel[...].astype(dtype)
+        bias = self.modulation.bias[...].astype(dtype)
+        modulation = (cond.astype(dtype) @ kernel + bias)[:, None, :]
+        scale, shift, gate = jnp.split(modulation, 3, axis=-1)
+        return (normed * (1 + scale) + shift).astype(dtype), gate
+
+
+class FeedForward(nnx.Module):
+    """Gated-GELU MLP: ``(gelu(x·W0) * (x·W1)) · W_linear`` with ``gating_einsum`` of shape (2, D, F)."""
+
+    def __init__(self, width: int, hidden: int, *, rngs: nnx.Rngs):
+        init = nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,))
+        self.gating_einsum = nnx.Param(init(rngs.params(), (2, width, hidden), jnp.float32))
+        self.linear = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (hidden, width), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: [B, T, D] -> [B, T, D]."""
+        w = self.gating_einsum[...].astype(x.dtype)
+        activations = jax.nn.gelu(jnp.dot(x, w[0])) * jnp.dot(x, w[1])
+        return jnp.dot(activations, self.linear[...].astype(x.dtype))
+
+
+class ExpertLayer(nnx.Module):
+    """One expert's weights in one layer: norms, q/kv/out projections, MLP."""
+
+    def __init__(self, spec: ExpertSpec, *, rngs: nnx.Rngs):
+        c = spec.config
+        self.pre_attention_norm = RMSNorm(c.width, spec.adarms_cond_dim, rngs=rngs)
+        self.q_einsum = Einsum(
+            (c.num_heads, c.width, c.head_dim),
+            nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+            rngs=rngs,
+        )
+        self.kv_einsum = Einsum(
+            (2, c.num_kv_heads, c.width, c.head_dim),
+            nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+            rngs=rngs,
+        )
+        self.attn_vec_einsum = Einsum(
+            (c.num_heads, c.head_dim, c.width),
+            nnx.initializers.lecun_normal(in_axis=(-3, -2), out_axis=-1),
+            rngs=rngs,
+        )
+        self.pre_ffw_norm = RMSNorm(c.width, spec.adarms_cond_dim, rngs=rngs)
+        self.mlp = FeedForward(c.width, c.mlp_dim, rngs=rngs)
+
+
+def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
+    """RoPE with split halves. x: [B, T, N, H]; positions: [B, T] int. Computed in float32, returned in x.dtype."""
+    freq_exponents = (2.0 / x.shape[-1]) * jnp.arange(x.shape[-1] // 2, dtype=jnp.float32)
+    timescale = max_wavelength**freq_exponents
+    radians = positions[..., None].astype(jnp.float32) / timescale[None, None, :]
+    radians = radians[..., None, :]
+    sin, cos = jnp.sin(radians), jnp.cos(radians)
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+def attention_weights_einsum(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array) -> jax.Array:
+    """Grouped-query attention as openpi computes it (fp32 logits, big-negative masking, fp32 softmax).
+
+    q: [B, T, N, H] (already scaled); k, v: [B, S, K, H]; mask: [B, T, S] bool. Returns [B, T, N, H].
+    """
+    num_kv = k.shape[2]
+    q = einops.rearrange(q, "B T (K G) H -> B T K G H", K=num_kv)
+    logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+    masked = jnp.where(mask[:, None, None, :, :], logits, BIG_NEG)
+    probs = jax.nn.softmax(masked, axis=-1).astype(v.dtype)
+    encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v)
+    return einops.rearrange(encoded, "B T K G H -> B T (K G) H")
+
+
+def _gated_residual(x: jax.Array, y: jax.Array, gate: jax.Array | None) -> jax.Array:
+    return x + y if gate is None else x + y * gate
+
+
+class Block(nnx.Module):
+    """One transformer layer over all experts (weights per expert, attention shared)."""
+
+    def __init__(self, experts: Sequence[ExpertSpec], *, rngs: nnx.Rngs):
+        self.expert_names = tuple(e.name for e in experts)
+        self.head_dim = experts[0].config.head_dim
+        self.experts = nnx.Dict({e.name: ExpertLayer(e, rngs=rngs) for e in experts})
+
+    def __call__(
+        self,
+        xs: Sequence[jax.Array | None],
+        positions: jax.Array,
+        mask: jax.Array,
+        conds: Sequence[jax.Array | None],
+        kv_cache: tuple[jax.Array, jax.Array] | None,
+    ) -> tuple[list[jax.Array | None], tuple[jax.Array, jax.Array]]:
+        """xs: per expert [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S]; kv_cache ([B, S_c, K, H] x2).
+
+        Returns the new per-expert streams and this layer's (k, v) over cache + new tokens, [B, S, K, H].
+        """
+        layers = [self.experts[name] for name in self.expert_names]
+        qs, ks, vs, gates = [], [], [], []
+        for layer, x, cond in zip(layers, xs, conds):
+            if x is None:
+                gates.append(None)
+                continue
+            normed, gate = layer.pre_attention_norm(x, cond)
+            gates.append(gate)
+            qs.append(layer.q_einsum("BTD,NDH->BTNH", normed))
+            k, v = layer.kv_einsum("BSD,2KDH->2BSKH", normed)
+            ks.append(k)
+            vs.append(v)
+        q, k, v = (jnp.concatenate(parts, axis=1) for parts in (qs, ks, vs))
+        q = apply_rope(q, positions) * jnp.asarray(self.head_dim**-0.5, q.dtype)
+        k = apply_rope(k, positions)
+        if kv_cache is not None:
+            k = jnp.concatenate([kv_cache[0].astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([kv_cache[1].astype(v.dtype), v], axis=1)
+        if mask.shape != (q.shape[0], q.shape[1], k.shape[1]):
+            raise ValueError(f"attention mask has shape {mask.shape}; expected (B, T, S) = {q.shape[:2] + k.shape[1:2]}")
+        encoded = attention_weights_einsum(q, k, v, mask)
+
+        out: list[jax.Array | None] = []
+        start = 0
+        for layer, x, gate, cond in zip(layers, xs, gates, conds):
+            if x is None:
+                out.append(None)
+                continue
+            end = start + x.shape[1]
+            attn_out = layer.attn_vec_einsum("BTNH,NHD->BTD", encoded[:, start:end])
+            start = end
+            x = _gated_residual(x, attn_out, gate)
+            normed, ffw_gate = layer.pre_ffw_norm(x, cond)
+            out.append(_gated_residual(x, layer.mlp(normed), ffw_gate))
+        return out, (k, v)
+
+
+class Embedder(nnx.Module):
+    """Token embedding (expert 0 only), scaled by sqrt(width); ``decode`` is the tied output projection."""
+
+    def __init__(self, vocab_size: int, width: int, *, rngs: nnx.Rngs):
+        self.input_embedding = nnx.Param(nnx.initializers.normal()(rngs.params(), (vocab_size, width), jnp.float32))
+
+    def encode(self, tokens: jax.Array) -> jax.Array:
+        """tokens: [B, T] int -> [B, T, D] float32."""
+        x = self.input_embedding[...][(tokens,)]
+        return x * jnp.sqrt(self.input_embedding.shape[-1]).astype(x.dtype)
+
+    def decode(self, x: jax.Array) -> jax.Array:
+        """x: [B, T, D] -> logits [B, T, V]."""
+        return jnp.dot(x, self.input_embedding[...].T.astype(x.dtype))
+
+
+KVCache = tuple[jax.Array, jax.Array]  # ([L, B, S, K, H], [L, B, S, K, H])
+
+class Transformer(nnx.Module):
+    """Multi-expert Gemma: embedder (expert 0), ``depth`` stacked layers (leading axis L), one final norm per expert.
+
+    Call with one embedded stream per expert (``None`` skips it), positions [B, T], a boolean mask [B, T, S], per-expert
+    adaRMS conditions and an optional KV cache of earlier tokens; returns per-expert outputs and the KV cache of
+    everything attended to in this call.
+    """
+
+    def __init__(
+        self,
+        experts: Sequence[ExpertSpec],
+        *,
+        vocab_size: int = PALIGEMMA_VOCAB_SIZE,
+        dtype: str = "float32",
+        remat_policy: str = "nothing_saveable",
+        rngs: nnx.Rngs,
+    ):
+        if not experts:
+            raise ValueError("Transformer needs at least one expert")
+        first = experts[0].config
+        for e in experts:
+            c = e.config
+            if (c.depth, c.num_heads, c.num_kv_heads, c.head_dim) != (
+                first.depth,
+                first.num_heads,
+                first.num_kv_heads,
+                first.head_dim,
+            ):
+                raise ValueError(
+                    f"expert {e.name!r} has depth/heads/kv_heads/head_dim "
+                    f"{(c.depth, c.num_heads, c.num_kv_heads, c.head_dim)}, but experts sharing attention must match "
+                    f"expert {experts[0].name!r}: {(first.depth, first.num_heads, first.num_kv_heads, first.head_dim)}"
+                )
+        if len({e.name for e in experts}) != len(experts):
+            raise ValueError(f"expert names must be unique: {[e.name for e in experts]}")
+        self.specs = tuple(experts)
+        self.dtype = dtype
+        self.remat_policy = remat_policy
+        self.embedder = Embedder(vocab_size, first.width, rngs=rngs)
+        self.layers = make_stacked(lambda r: Block(experts, rngs=r), first.depth, rngs)
+        self.final_norms = nnx.Dict({e.name: RMSNorm(e.config.width, e.adarms_cond_dim, rngs=rngs) for e in experts})
+
+    @property
+    def expert_names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.specs)
+
+    def embed(self, tokens: jax.Array) -> jax.Array:
+        """tokens: [B, T] int32 -> [B, T, D0] in the compute dtype."""
+        return self.embedder.encode(tokens).astype(self.dtype)
+
+    def __call__(
+        self,
+        embedded: Sequence[jax.Array | None],
+        positions: jax.Array,
+        mask: jax.Array,
+        adarms_cond: Sequence[jax.Array | None] | None = None,
+        *,
+        kv_cache: KVCache | None = None,
+    ) -> tuple[list[jax.Array | None], KVCache]:
+        """embedded: per expert [B, T_i, D_i] or None; positions: [B, T]; mask: [B, T, S] with S = cache + T.
+
+        Returns (per-expert outputs after the final norm, KV cache ([L, B, S, K, H], [L, B, S, K, H])).
+        """
+        if len(embedded) != len(self.specs):
+            raise ValueError(f"got {len(embedded)} token streams for {len(self.specs)} experts {self.expert_names}")
+        conds = list(adarms_cond) if adarms_cond is not None else [None] * len(self.specs)
+        xs = [None if e is None else e.astype(self.dtype) for e in embedded]
+        xs, new_cache = scan_stacked(
+            self.layers,
+            lambda block, carry, cache: block(carry, positions, mask, conds, cache),
+            xs,
+            kv_cache,
+            remat_policy=self.remat_policy,
+        )
+        outs = [
+            None if x is None else self.final_norms[spec.name](x, cond)[0]
+            for spec, x, cond in zip(self.specs, xs, conds)
+        ]
+        return outs, new_cache

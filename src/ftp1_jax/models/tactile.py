@@ -1,0 +1,644 @@
+"""FTP-1 heterogeneous tactile encoders and the 48-slot tactile token assembly (Flax NNX).
+
+One encoder per tokenizer key ``f"{sensor}_{type}_{'_'.join(per_area_shape)}"`` (types ``image``,
+``matrix``, ``state``, ``binary``), shared by every area, hand and domain with that key; image encoders
+feed one shared T3 trunk + ``image_proj``. :class:`TactileEncoderBank` scatters the per-area tokens into
+the 48 function-area slots (0-23 right hand, 24-47 left hand), adds the area embedding on valid slots,
+applies ``unified_proj`` and re-zeroes invalid slots. See docs/tactile.md.
+
+Pure-dict param tree of the bank (``nnx.to_pure_dict(nnx.state(bank, nnx.Param))``):
+
+    encoders/<tokenizer key>/...            one subtree per key (layouts in each encoder's docstring)
+    area_embedding/embedding                (48, D_t)
+    unified_proj/norm/{scale,bias}          (D_t,)
+    unified_proj/fc1/{kernel (D_t,D_t),bias}, unified_proj/fc2/{kernel,bias}
+    shared_image_trunk/blocks/<i>/...       T3 trunk (see models/vit.py), only if some key is an image
+    shared_image_trunk/norm/{scale,bias}
+    shared_image_trunk/image_proj/{kernel (E,D_t),bias}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Iterable
+from collections.abc import Mapping
+from collections.abc import Sequence
+from typing import Any
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.models.vit import ENCODER_LN_EPS
+from ftp1_jax.models.vit import TRUNK_LN_EPS
+from ftp1_jax.models.vit import T3SensorEncoder
+from ftp1_jax.models.vit import T3Trunk
+
+try:  # the embodiment engineer owns these constants; keep a local copy until the lead unifies.
+    from ftp1_jax.embodiment.unified import AREAS_PER_HAND
+    from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS
+except ImportError:  # pragma: no cover - depends on the other engineer's progress
+    AREAS_PER_HAND = 24  # function areas per hand (FTP-1 single_hand_num_tactile_areas)
+    NUM_TACTILE_SLOTS = 48  # 2 hands x 24; left-hand ids are offset by +24 in the data loader
+
+TACTILE_TYPES = ("image", "matrix", "state", "binary")
+UNIFIED_PROJ_LN_EPS = 1e-5
+
+# --------------------------------------------------------------------------------------------------
+# Fourier features
+# --------------------------------------------------------------------------------------------------
+
+
+def fourier_scaling_factors(num_features: int = 8, min_period: float = 1e-3, max_period: float = 1.0) -> np.ndarray:
+    """(num_features // 2,) float32 angular frequencies 2*pi/period, periods geometric in [min, max].
+
+    Reproduces FTP-1's float32 arithmetic bit for bit (torch's symmetric float32 ``linspace``, then
+    ``min * (max/min) ** fraction``, ``1/period * 2 * pi``): a 1-ulp change moves the phase of the
+    highest band (~6283 x) by ~4e-4 |x|.
+    """
+    if num_features % 2 or num_features <= 0:
+        raise ValueError(f"fourier_scaling_factors: num_features must be even and > 0, found {num_features}")
+    n = num_features // 2
+    f32 = np.float32
+    if n == 1:
+        fraction = np.zeros((1,), f32)
+    else:
+        step = f32(1.0) / f32(n - 1)
+        fraction = np.array(
+            [f32(i) * step if i < n // 2 else f32(1.0) - f32(n - 1 - i) * step for i in range(n)], f32
+        )
+    period = f32(min_period) * np.power(f32(max_period / min_period), fraction).astype(f32)
+    return ((f32(1.0) / period.astype(f32)) * f32(2.0) * f32(math.pi)).astype(f32)
+
+
+def fourier_features(
+    x: jax.Array, num_features: int = 8, min_period: float = 1e-3, max_period: float = 1.0
+) -> jax.Array:
+    """x (..., D) -> (..., D * F) with feature d*F + j = [sin(x_d s_0..s_{F/2-1}), cos(x_d s_...)][j]."""
+    scale = jnp.asarray(fourier_scaling_factors(num_features, min_period, max_period))
+    angles = x.astype(jnp.float32)[..., None] * scale
+    feats = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+    return feats.reshape(*x.shape[:-1], x.shape[-1] * num_features)
+
+
+def fourier_embed(
+    x: jax.Array, num_features: int = 8, min_period: float = 1e-3, max_period: float = 1.0
+) -> jax.Array:
+    """x (..., D) -> (..., D + D*F): the raw values, then :func:`fourier_features` (float32)."""
+    return jnp.concatenate(
+        [x.astype(jnp.float32), fourier_features(x, num_features, min_period, max_period)], axis=-1
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# Per-type encoders
+# --------------------------------------------------------------------------------------------------
+
+
+def _linear(d_in: int, d_out: int, dtype: jnp.dtype, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(d_in, d_out, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+
+
+class StateEncoder(nnx.Module):
+    """FTP-1 ``FourierStateEncoder``: [x | Fourier(x)] -> Linear 2W, GELU, Linear 2W, GELU, Linear W.
+
+    Used for ``state`` tactile keys (input D -> D_t) and as FTP-1's proprioception ``state_encoder``
+    (D = 120 -> W_a). Params: ``fc1/{kernel (D*(1+F), 2W), bias}``, ``fc2 (2W, 2W)``, ``fc3 (2W, W)``.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        *,
+        fourier_dim: int = 8,
+        min_period: float = 1e-3,
+        max_period: float = 1.0,
+        dtype: jnp.dtype = jnp.float32,
+        rngs: nnx.Rngs,
+    ):
+        self.in_dim = in_dim
+        self.fourier = (fourier_dim, min_period, max_period)
+        self.dtype = dtype
+        self.fc1 = _linear(in_dim * (1 + fourier_dim), 2 * out_dim, dtype, rngs)
+        self.fc2 = _linear(2 * out_dim, 2 * out_dim, dtype, rngs)
+        self.fc3 = _linear(2 * out_dim, out_dim, dtype, rngs)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (..., D) -> (..., W)."""
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"StateEncoder: expected last dim {self.in_dim}, found shape {tuple(x.shape)}")
+        h = fourier_embed(x, *self.fourier).astype(self.dtype)
+        h = jax.nn.gelu(self.fc1(h), approximate=False)
+        h = jax.nn.gelu(self.fc2(h), approximate=False)
+        return self.fc3(h)
+
+
+class ArrayEncoder(nnx.Module):
+    """FTP-1 ``MatrixCNNEncoder`` for per-area (H, W) or (H, W, C) taxel arrays.
+
+    Channels [raw C | Fourier C*F (channel c*F + j)] -> ``num_layers`` x [Conv3x3 (2 D_t), exact GELU,
+    MaxPool2 while either side > 4] -> flatten in NCHW order -> Linear 2 D_t -> ReLU -> Linear D_t.
+    Params: ``convs/<i>/{kernel (3,3,C_in,2D_t), bias}``, ``fc1/{kernel (2D_t*h*w, 2D_t), bias}``,
+    ``fc2/{kernel (2D_t, D_t), bias}``; ``pools`` records which conv layers pool.
+    """
+
+    def __init__(
+        self,
+        shape: Sequence[int],
+        out_dim: int,
+        *,
+        num_layers: int = 3,
+        fourier_dim: int = 8,
+        min_period: float = 1e-3,
+        max_period: float = 1.0,
+        dtype: jnp.dtype = jnp.float32,
+        rngs: nnx.Rngs,
+    ):
+        shape = tuple(int(s) for s in shape)
+        if len(shape) not in (2, 3):
+            raise ValueError(f"ArrayEncoder: per-area shape must be (H, W) or (H, W, C), found {shape}")
+        self.shape = shape
+        h, w = shape[0], shape[1]
+        c = 1 if len(shape) == 2 else shape[2]
+        self.fourier = (fourier_dim, min_period, max_period)
+        self.dtype = dtype
+        hidden = 2 * out_dim
+        convs, pools = [], []
+        c_in = c * (1 + fourier_dim)
+        for _ in range(num_layers):
+            convs.append(
+                nnx.Conv(
+                    c_in,
+                    hidden,
+                    kernel_size=(3, 3),
+                    padding=((1, 1), (1, 1)),
+                    dtype=dtype,
+                    param_dtype=jnp.float32,
+                    rngs=rngs,
+                )
+            )
+            pool = h > 4 or w > 4
+            pools.append(pool)
+            if pool:
+                h, w = h // 2, w // 2
+            c_in = hidden
+        self.convs = nnx.List(convs)
+        self.pools = tuple(pools)
+        self.out_hw = (h, w)
+        self.fc1 = _linear(hidden * h * w, hidden, dtype, rngs)
+        self.fc2 = _linear(hidden, out_dim, dtype, rngs)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (B, *shape) -> (B, D_t)."""
+        if tuple(x.shape[1:]) != self.shape:
+            raise ValueError(f"ArrayEncoder: expected (B, {self.shape}), found {tuple(x.shape)}")
+        if len(self.shape) == 2:
+            x = x[..., None]
+        h = fourier_embed(x, *self.fourier).astype(self.dtype)  # (B, H, W, C*(1+F)), raw channels first
+        for conv, pool in zip(self.convs, self.pools):
+            h = jax.nn.gelu(conv(h), approximate=False)
+            if pool:
+                h = nnx.max_pool(h, window_shape=(2, 2), strides=(2, 2), padding="VALID")
+        h = jnp.transpose(h, (0, 3, 1, 2)).reshape(h.shape[0], -1)  # torch Flatten of NCHW
+        return self.fc2(jax.nn.relu(self.fc1(h)))
+
+
+class BinaryEncoder(nnx.Module):
+    """FTP-1 binary tokenizer: ``Embedding(2, D_t)`` indexed by the 0/1 value (truncated like ``.long()``).
+
+    Params: ``embedding/embedding (2, D_t)``.
+    """
+
+    def __init__(self, out_dim: int, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs):
+        self.dtype = dtype
+        self.embedding = nnx.Embed(2, out_dim, param_dtype=jnp.float32, rngs=rngs)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (B, 1) values in [0, 1] -> (B, D_t). Values are truncated to int and clipped to {0, 1}."""
+        if x.shape[-1] != 1:
+            raise ValueError(f"BinaryEncoder: expected (B, 1), found {tuple(x.shape)}")
+        idx = jnp.clip(x[..., 0].astype(jnp.int32), 0, 1)
+        return self.embedding(idx).astype(self.dtype)
+
+
+class SharedImageTrunk(T3Trunk):
+    """The shared T3 trunk of all image sensors + ``image_proj`` on the CLS token after the final norm.
+
+    With ``token_dim=None`` there is no projection and the module is a plain :class:`T3Trunk` (T3 parity).
+    """
+
+    def __init__(
+        self,
+        *,
+        width: int,
+        depth: int,
+        num_heads: int,
+        mlp_dim: int,
+        token_dim: int | None,
+        ln_eps: float = TRUNK_LN_EPS,
+        dtype: jnp.dtype = jnp.float32,
+        rngs: nnx.Rngs,
+    ):
+        super().__init__(
+            width=width, depth=depth, num_heads=num_heads, mlp_dim=mlp_dim, ln_eps=ln_eps, dtype=dtype, rngs=rngs
+        )
+        self.image_proj = _linear(width, token_dim, dtype, rngs) if token_dim is not None else None
+
+    def project(self, tokens: jax.Array) -> jax.Array:
+        """ViT tokens (B, 1+P, E) -> image_proj(norm(blocks(tokens))[:, 0]) (B, D_t)."""
+        if self.image_proj is None:
+            raise ValueError("SharedImageTrunk.project: built with token_dim=None (no image_proj)")
+        return self.image_proj(self(tokens, pooling="cls"))
+
+
+# --------------------------------------------------------------------------------------------------
+# Specs and config
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileSpec:
+    """One tokenizer: sensor name, encoder type and per-area shape (without T and N)."""
+
+    sensor: str
+    type: str
+    shape: tuple[int, ...]
+
+    def __post_init__(self):
+        if self.type not in TACTILE_TYPES:
+            raise ValueError(f"TactileSpec {self.sensor}: type must be one of {TACTILE_TYPES}, found {self.type!r}")
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+        if not self.shape:
+            raise ValueError(f"TactileSpec {self.sensor}/{self.type}: empty per-area shape")
+
+    @property
+    def key(self) -> str:
+        """FTP-1 tokenizer key ``f"{sensor}_{type}_{'_'.join(shape)}"``."""
+        return f"{self.sensor}_{self.type}_{'_'.join(str(s) for s in self.shape)}"
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileEntry:
+    """One ``tactile_input_config_file.json`` entry: a tactile key of one domain."""
+
+    spec: TactileSpec
+    function_areas: tuple[int, ...]
+    history: int  # T of the config shape [T, N, *D]
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTGeometry:
+    """Width E, depth, heads and MLP width of a T3 ViT stack."""
+
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileBankConfig:
+    """Everything needed to build a :class:`TactileEncoderBank`.
+
+    Defaults are FTP-1's released sizes (T3 medium: E 768, encoder depth 3, trunk depth 9, 12 heads).
+    ``domains`` optionally keeps the ``tactile_input_config_file.json`` entries for key resolution.
+    """
+
+    token_dim: int
+    specs: tuple[TactileSpec, ...]
+    num_slots: int = NUM_TACTILE_SLOTS
+    fourier_dim: int = 8
+    fourier_min_period: float = 1e-3
+    fourier_max_period: float = 1.0
+    cnn_num_layers: int = 3
+    patch_size: int = 16
+    image_encoder: ViTGeometry = ViTGeometry(768, 3, 12, 3072)
+    trunk: ViTGeometry = ViTGeometry(768, 9, 12, 3072)
+    domains: Mapping[str, Mapping[str, TactileEntry]] = dataclasses.field(
+        default_factory=dict, hash=False, compare=False
+    )
+
+    def __post_init__(self):
+        keys = [s.key for s in self.specs]
+        dup = sorted({k for k in keys if keys.count(k) > 1})
+        if dup:
+            raise ValueError(f"TactileBankConfig: duplicate tokenizer keys {dup}")
+
+    @property
+    def has_image(self) -> bool:
+        return any(s.type == "image" for s in self.specs)
+
+    def spec(self, key: str) -> TactileSpec:
+        for s in self.specs:
+            if s.key == key:
+                return s
+        raise KeyError(f"unknown tactile tokenizer key {key!r}; this bank has {[s.key for s in self.specs]}")
+
+    def resolve(self, domain: str, tactile_key: str, sensor: str | None = None) -> TactileEntry:
+        """The entry of ``tactile_key`` (e.g. ``right_tactile_gripper``) in ``domain``."""
+        if domain not in self.domains:
+            raise KeyError(f"unknown tactile domain {domain!r}; known: {sorted(self.domains)}")
+        entries = self.domains[domain]
+        if tactile_key not in entries:
+            raise KeyError(f"domain {domain!r} has no tactile key {tactile_key!r}; it has {sorted(entries)}")
+        entry = entries[tactile_key]
+        if sensor is not None and entry.spec.sensor != sensor:
+            raise KeyError(
+                f"domain {domain!r} tactile key {tactile_key!r}: config sensor {entry.spec.sensor!r}, "
+                f"batch names {sensor!r}"
+            )
+        return entry
+
+
+def specs_from_list(items: Iterable[tuple[str, str, Sequence[int]] | TactileSpec]) -> tuple[TactileSpec, ...]:
+    """Plain (sensor, type, per_area_shape) triples -> unique specs in first-seen order."""
+    out: dict[str, TactileSpec] = {}
+    for item in items:
+        spec = item if isinstance(item, TactileSpec) else TactileSpec(str(item[0]), str(item[1]), tuple(item[2]))
+        out.setdefault(spec.key, spec)
+    return tuple(out.values())
+
+
+def parse_tactile_input_config(
+    config: Mapping[str, Any], where: str = "tactile_input_config_file.json"
+) -> dict[str, dict[str, TactileEntry]]:
+    """FTP-1 ``{domain: {tactile_key: {shape [T,N,*D], function_areas, sensor, type}}}`` -> entries."""
+    domains: dict[str, dict[str, TactileEntry]] = {}
+    for domain, keys in config.items():
+        domains[domain] = {}
+        for tactile_key, entry in keys.items():
+            loc = f"{where}: {domain}/{tactile_key}"
+            missing = [f for f in ("shape", "function_areas", "sensor", "type") if f not in entry]
+            if missing:
+                raise ValueError(f"{loc}: missing fields {missing}")
+            shape = tuple(int(s) for s in entry["shape"])
+            if len(shape) < 3:
+                raise ValueError(f"{loc}: shape must be [T, N, *D], found {list(shape)}")
+            areas = tuple(int(a) for a in entry["function_areas"])
+            if len(areas) != shape[1]:
+                raise ValueError(f"{loc}: {len(areas)} function_areas for N={shape[1]} areas")
+            spec = TactileSpec(str(entry["sensor"]), str(entry["type"]), shape[2:])
+            domains[domain][tactile_key] = TactileEntry(spec, areas, shape[0])
+    return domains
+
+
+def bank_config_from_tactile_input_config(
+    config: Mapping[str, Any], *, token_dim: int, **overrides: Any
+) -> TactileBankConfig:
+    """Build a :class:`TactileBankConfig` from FTP-1's ``tactile_input_config_file.json`` content."""
+    domains = parse_tactile_input_config(config)
+    specs = specs_from_list(e.spec for d in domains.values() for e in d.values())
+    return TactileBankConfig(token_dim=token_dim, specs=specs, domains=domains, **overrides)
+
+
+# --------------------------------------------------------------------------------------------------
+# Bank
+# --------------------------------------------------------------------------------------------------
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass, data_fields=["values", "areas", "present"], meta_fields=["key"]
+)
+@dataclasses.dataclass(frozen=True)
+class TactileGroup:
+    """One tactile key of a batch: tokenizer key (static), values (B, N, *shape), areas (B, N) int32
+    (left hand already +24), present (B,) bool. A pytree whose only leaves are the three arrays, so a
+    ``{name: TactileGroup}`` dict can be passed straight through ``jax.jit``."""
+
+    key: str
+    values: jax.Array
+    areas: jax.Array
+    present: jax.Array
+
+    def __iter__(self):
+        return iter((self.key, self.values, self.areas, self.present))
+
+
+def image_hwc(shape: Sequence[int]) -> tuple[tuple[int, int], int, Literal["hwc", "chw", "hw"]]:
+    """Per-area image shape -> ((H, W), channels, layout); (3, H, W) is channels-first as in FTP-1."""
+    shape = tuple(shape)
+    if len(shape) == 2:
+        return (shape[0], shape[1]), 1, "hw"
+    if len(shape) == 3 and shape[0] == 3:
+        return (shape[1], shape[2]), 3, "chw"
+    if len(shape) == 3:
+        return (shape[0], shape[1]), shape[2], "hwc"
+    raise ValueError(f"image tactile shape must be (H, W), (H, W, C) or (3, H, W), found {shape}")
+
+
+class TactileEncoderBank(nnx.Module):
+    """All tactile tokenizers + area embedding + ``unified_proj`` + shared image trunk."""
+
+    def __init__(self, config: TactileBankConfig, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs):
+        self.config = config
+        self.dtype = dtype
+        d = config.token_dim
+        fourier = dict(
+            fourier_dim=config.fourier_dim,
+            min_period=config.fourier_min_period,
+            max_period=config.fourier_max_period,
+        )
+        encoders: dict[str, nnx.Module] = {}
+        for spec in config.specs:
+            if spec.type == "image":
+                hw, chans, _ = image_hwc(spec.shape)
+                g = config.image_encoder
+                encoders[spec.key] = T3SensorEncoder(
+                    img_size=hw,
+                    width=g.width,
+                    depth=g.depth,
+                    num_heads=g.num_heads,
+                    mlp_dim=g.mlp_dim,
+                    patch_size=config.patch_size,
+                    in_chans=chans,
+                    ln_eps=ENCODER_LN_EPS,
+                    dtype=dtype,
+                    rngs=rngs,
+                )
+            elif spec.type == "matrix":
+                encoders[spec.key] = ArrayEncoder(
+                    spec.shape, d, num_layers=config.cnn_num_layers, dtype=dtype, rngs=rngs, **fourier
+                )
+            elif spec.type == "state":
+                if len(spec.shape) != 1:
+                    raise ValueError(f"state tactile key {spec.key}: per-area shape must be (D,), found {spec.shape}")
+                encoders[spec.key] = StateEncoder(spec.shape[0], d, dtype=dtype, rngs=rngs, **fourier)
+            else:
+                if spec.shape != (1,):
+                    raise ValueError(f"binary tactile key {spec.key}: per-area shape must be (1,), found {spec.shape}")
+                encoders[spec.key] = BinaryEncoder(d, dtype=dtype, rngs=rngs)
+        self.encoders = nnx.Dict(encoders)
+        self.area_embedding = nnx.Embed(config.num_slots, d, param_dtype=jnp.float32, rngs=rngs)
+        self.unified_proj = UnifiedProj(d, dtype=dtype, rngs=rngs)
+        if config.has_image:
+            g = config.trunk
+            if g.width != config.image_encoder.width:
+                raise ValueError(
+                    f"TactileBankConfig: image encoder width {config.image_encoder.width} != trunk width {g.width}"
+                )
+            self.shared_image_trunk = SharedImageTrunk(
+                width=g.width,
+                depth=g.depth,
+                num_heads=g.num_heads,
+                mlp_dim=g.mlp_dim,
+                token_dim=d,
+                dtype=dtype,
+                rngs=rngs,
+            )
+        else:
+            self.shared_image_trunk = None
+
+    # ---- per-key encoding -------------------------------------------------------------------------
+
+    def _encoder(self, key: str, where: str) -> nnx.Module:
+        if key not in self.encoders:
+            raise KeyError(
+                f"{where}: unknown tactile tokenizer key {key!r}; this bank has {sorted(self.encoders.keys())}"
+            )
+        return self.encoders[key]
+
+    def vit_tokens(self, key: str, values: jax.Array) -> jax.Array:
+        """Image key: values (B, N, *shape) -> per-sensor T3 ViT tokens (B, N, 1+P, E)."""
+        spec = self.config.spec(key)
+        _, chans, layout = image_hwc(spec.shape)
+        b, n = values.shape[:2]
+        x = values.reshape(b * n, *spec.shape)
+        if layout == "chw":
+            x = jnp.transpose(x, (0, 2, 3, 1))
+        elif layout == "hw":
+            x = x[..., None]
+        tokens = self._encoder(key, "vit_tokens")(x)
+        return tokens.reshape(b, n, *tokens.shape[1:])
+
+    def encode(self, key: str, values: jax.Array) -> jax.Array:
+        """values (B, N, *per_area_shape) -> per-area tokens (B, N, D_t) (image: after trunk + proj)."""
+        spec = self.config.spec(key)
+        if tuple(values.shape[2:]) != spec.shape:
+            raise ValueError(
+                f"tactile key {key}: expected values (B, N, {', '.join(map(str, spec.shape))}), "
+                f"found {tuple(values.shape)}"
+            )
+        b, n = values.shape[:2]
+        if spec.type == "image":
+            vit = self.vit_tokens(key, values)
+            out = self.shared_image_trunk.project(vit.reshape(b * n, *vit.shape[2:]))
+        else:
+            out = self._encoder(key, "encode")(values.reshape(b * n, *spec.shape))
+        return out.reshape(b, n, -1).astype(self.dtype)
+
+    # ---- assembly ---------------------------------------------------------------------------------
+
+    def scatter(self, groups: Mapping[str, TactileGroup | tuple]) -> tuple[jax.Array, jax.Array]:
+        """Per-key tokens -> (slot tokens (B, S, D_t) before area embedding, valid (B, S) bool).
+
+        Each encoder runs under ``lax.cond(any(present))``: a batch pays only for the sensors in it.
+        Absent examples' tokens are replaced by zeros (``where``, so NaN garbage never leaks).
+        """
+        if not groups:
+            raise ValueError("TactileEncoderBank: groups is empty (need at least one tactile group)")
+        items = [(name, g if isinstance(g, TactileGroup) else TactileGroup(*g)) for name, g in groups.items()]
+        b = items[0][1].values.shape[0]
+        s, d = self.config.num_slots, self.config.token_dim
+        tokens = jnp.zeros((b, s, d), self.dtype)
+        valid = jnp.zeros((b, s), bool)
+        for name, g in items:
+            self._encoder(g.key, f"group {name!r}")
+            where = f"group {name!r} (key {g.key})"
+            if g.values.shape[0] != b or g.areas.shape[0] != b or tuple(g.present.shape) != (b,):
+                raise ValueError(
+                    f"{where}: batch mismatch: values {tuple(g.values.shape)}, areas {tuple(g.areas.shape)}, "
+                    f"present {tuple(g.present.shape)}; expected leading B={b} and present (B,)"
+                )
+            n = g.values.shape[1]
+            if tuple(g.areas.shape) != (b, n):
+                raise ValueError(f"{where}: areas must be (B, N)=({b}, {n}), found {tuple(g.areas.shape)}")
+            spec = self.config.spec(g.key)
+            if tuple(g.values.shape[2:]) != spec.shape:
+                raise ValueError(
+                    f"{where}: expected values (B, N, {', '.join(map(str, spec.shape))}), found {tuple(g.values.shape)}"
+                )
+            present = jnp.asarray(g.present, bool)
+            zeros = jnp.zeros((b, n, d), self.dtype)
+            encoded = jax.lax.cond(
+                jnp.any(present),
+                lambda v, key=g.key: self.encode(key, v),
+                lambda v: zeros,
+                g.values,
+            )
+            encoded = jnp.where(present[:, None, None], encoded, 0)
+            # absent examples scatter to the out-of-range slot S, which mode="drop" discards
+            areas = jnp.where(present[:, None], jnp.asarray(g.areas, jnp.int32), s)
+            rows = jnp.broadcast_to(jnp.arange(b)[:, None], (b, n))
+            tokens = tokens.at[rows, areas].set(encoded, mode="drop")
+            valid = valid.at[rows, areas].set(True, mode="drop")
+        return tokens, valid
+
+    def assemble(self, tokens: jax.Array, valid: jax.Array) -> jax.Array:
+        """(B, S, D_t) scattered tokens -> + area embedding on valid slots (the ``pre_unified`` input)."""
+        emb = self.area_embedding.embedding.value.astype(self.dtype)
+        return tokens + jnp.where(valid[..., None], emb[None], 0)
+
+    def __call__(self, groups: Mapping[str, TactileGroup | tuple]) -> tuple[jax.Array, jax.Array]:
+        """groups {name: (key, values (B,N,*shape), areas (B,N) int, present (B,) bool)} ->
+        (tokens (B, 48, D_t), valid (B, 48) bool); invalid slots are exactly 0."""
+        tokens, valid = self.scatter(groups)
+        out = self.unified_proj(self.assemble(tokens, valid))
+        return jnp.where(valid[..., None], out, 0).astype(self.dtype), valid
+
+
+class UnifiedProj(nnx.Module):
+    """FTP-1 ``unified_proj``: LayerNorm (eps 1e-5) -> Linear -> exact GELU -> Linear, all D_t wide."""
+
+    def __init__(self, width: int, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs):
+        self.norm = nnx.LayerNorm(
+            width, epsilon=UNIFIED_PROJ_LN_EPS, dtype=dtype, param_dtype=jnp.float32, rngs=rngs
+        )
+        self.fc1 = _linear(width, width, dtype, rngs)
+        self.fc2 = _linear(width, width, dtype, rngs)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x (..., D_t) -> (..., D_t)."""
+        return self.fc2(jax.nn.gelu(self.fc1(self.norm(x)), approximate=False))
+
+
+def groups_from_batch(
+    config: TactileBankConfig,
+    domain: str,
+    tactiles: Mapping[str, Any],
+    areas: Mapping[str, Any],
+    present: Any | None = None,
+) -> dict[str, TactileGroup]:
+    """FTP-1-style batch dicts -> bank groups.
+
+    tactiles[tactile_key] (B, T=1, N, *shape) (or (B, N, *shape)), areas[tactile_key] (B, N) int;
+    present (B,) bool (default all True). The tokenizer key comes from ``config.domains[domain]``.
+    """
+    groups: dict[str, TactileGroup] = {}
+    for tactile_key, values in tactiles.items():
+        entry = config.resolve(domain, tactile_key)
+        values = jnp.asarray(values)
+        shape = entry.spec.shape
+        if values.ndim == len(shape) + 3:
+            if values.shape[1] != 1:
+                raise NotImplementedError(
+                    f"tactile key {tactile_key}: history T={values.shape[1]} > 1 is not supported (FTP-1 "
+                    "releases T=1); see docs/tactile.md"
+                )
+            values = values[:, 0]
+        if tuple(values.shape[2:]) != shape or values.ndim != len(shape) + 2:
+            raise ValueError(
+                f"tactile key {tactile_key} (domain {domain}): expected (B, [1,] N, {shape}), "
+                f"found {tuple(values.shape)}"
+            )
+        if tactile_key not in areas:
+            raise KeyError(f"tactile key {tactile_key}: no function areas given")
+        a = jnp.asarray(areas[tactile_key], jnp.int32)
+        b = values.shape[0]
+        p = jnp.ones((b,), bool) if present is None else jnp.asarray(present, bool)
+        groups[tactile_key] = TactileGroup(entry.spec.key, values, a, p)
+    return groups

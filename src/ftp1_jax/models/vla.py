@@ -1,0 +1,256 @@
+"""The vision-language-action model: pi0, pi0.5, FTP-1 and Tactile-VLA as one code path.
+
+Sequence = [prefix | (tactile) | suffix]:
+- prefix: SigLIP tokens of each camera, then the embedded prompt (VLM expert);
+- tactile (``ftp1``): 48 MTTS slot tokens (tactile expert);
+- suffix: (pi0: a state token, then) the noisy action chunk (action expert).
+Who attends to whom is a block table (``attention.py``); the flow-matching head is shared by all variants.
+Convention (openpi's): t = 1 is noise, t = 0 is data; x_t = t·noise + (1 - t)·actions; target u = noise - actions.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.models import attention
+from ftp1_jax.models import gemma
+from ftp1_jax.models import siglip
+from ftp1_jax.models.config import ModelConfig
+from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.observation import preprocess_images
+
+
+def posemb_sincos(pos: jax.Array, dim: int, min_period: float, max_period: float) -> jax.Array:
+    """Sine-cosine embedding of scalar positions. pos: [B] -> [B, dim] (sin half, then cos half)."""
+    if dim % 2:
+        raise ValueError(f"embedding dim {dim} must be even")
+    fraction = jnp.linspace(0.0, 1.0, dim // 2)
+    period = min_period * (max_period / min_period) ** fraction
+    angles = jnp.einsum("i,j->ij", pos, 1.0 / period * 2 * jnp.pi, precision=jax.lax.Precision.HIGHEST)
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def sample_flow_time(rng: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+    """t ~ Beta(1.5, 1)·0.999 + 0.001 (leans towards t = 1, the noise end). Returns batch_shape float32."""
+    return jax.random.beta(rng, 1.5, 1, batch_shape) * 0.999 + 0.001
+
+
+class VLA(nnx.Module):
+    """Multi-expert flow-matching VLA. Build through ``ModelConfig.create``."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.action_dim = cfg.action_dim
+        self.action_horizon = cfg.action_horizon
+        vlm, act = cfg.vlm, cfg.action_expert
+        self.img = siglip.Siglip(cfg.siglip, vlm.width, dtype=cfg.dtype, remat_policy=cfg.remat_policy, rngs=rngs)
+        self.llm = gemma.Transformer(
+            cfg.experts(), vocab_size=cfg.vocab_size, dtype=cfg.dtype, remat_policy=cfg.remat_policy, rngs=rngs
+        )
+        self.action_in_proj = nnx.Linear(cfg.action_dim, act.width, rngs=rngs)
+        self.action_out_proj = nnx.Linear(act.width, cfg.action_dim, rngs=rngs)
+        if cfg.uses_adarms:
+            self.time_mlp_in = nnx.Linear(act.width, act.width, rngs=rngs)
+            self.time_mlp_out = nnx.Linear(act.width, act.width, rngs=rngs)
+        else:
+            self.state_proj = nnx.Linear(cfg.action_dim, act.width, rngs=rngs)
+            self.action_time_mlp_in = nnx.Linear(2 * act.width, act.width, rngs=rngs)
+            self.action_time_mlp_out = nnx.Linear(act.width, act.width, rngs=rngs)
+        self._init_tactile(rngs)
+
+    def _init_tactile(self, rngs: nnx.Rngs) -> None:
+        """Tactile encoders and proprioception (FTP-1 / Tactile-VLA); see ``ftp1_parts.py``."""
+        if not self.cfg.has_tactile:
+            return
+        from ftp1_jax.models import ftp1_parts
+
+        ftp1_parts.init_tactile_parts(self, rngs)
+
+    # --- layout ----------------------------------------------------------------------------------------------------
+    @property
+    def expert_names(self) -> tuple[str, ...]:
+        return self.llm.expert_names
+
+    def block_table(self) -> np.ndarray:
+        """Block ids: 0 prefix, (1 tactile,) then the suffix blocks; see the module docstring."""
+        if self.cfg.variant == "ftp1":
+            # prefix sees prefix; tactile sees tactile; suffix sees everything (block-causal within the suffix).
+            return np.array([[1, 0, 0], [0, 1, 0], [1, 1, 1]], dtype=bool)
+        if self.cfg.variant == "pi0":
+            return attention.causal_block_table(3)  # prefix, state, actions
+        return attention.causal_block_table(2)  # prefix, actions
+
+    @property
+    def suffix_first_block(self) -> int:
+        return 2 if self.cfg.variant == "ftp1" else 1
+
+    # --- embeddings ------------------------------------------------------------------------------------------------
+    def embed_prefix(self, obs: Observation) -> attention.Segment:
+        """Image tokens of every camera (masked cameras included, marked invalid) then prompt tokens. Block 0."""
+        images, masks = preprocess_images(obs, self.cfg.image_keys, self.cfg.image_size)
+        tokens, valid = [], []
+        for key in self.cfg.image_keys:
+            t = self.img(images[key])
+            tokens.append(t)
+            valid.append(jnp.broadcast_to(masks[key][:, None], t.shape[:2]))
+        if self.cfg.variant == "tactile_vla":
+            from ftp1_jax.models import ftp1_parts
+
+            t, v = ftp1_parts.tactile_tokens(self, obs)
+            tokens.append(t.astype(tokens[0].dtype))
+            valid.append(v)
+        if obs.tokenized_prompt is not None:
+            tokens.append(self.llm.embed(obs.tokenized_prompt))
+            valid.append(obs.tokenized_prompt_mask.astype(bool))
+        tokens = jnp.concatenate([t.astype(self.cfg.dtype) for t in tokens], axis=1)
+        valid = jnp.concatenate(valid, axis=1)
+        return attention.Segment(tokens, valid, np.zeros(tokens.shape[1], np.int32))
+
+    def embed_tactile(self, obs: Observation) -> attention.Segment | None:
+        """FTP-1: the 48 MTTS slot tokens, block 1 (None for variants without a tactile expert)."""
+        if self.cfg.variant != "ftp1":
+            return None
+        from ftp1_jax.models import ftp1_parts
+
+        tokens, valid = ftp1_parts.tactile_tokens(self, obs)
+        return attention.Segment(tokens, valid, np.ones(tokens.shape[1], np.int32))
+
+    def time_condition(self, obs: Observation, timestep: jax.Array) -> jax.Array | None:
+        """adaRMS condition [B, C]: swish(out(swish(in(sincos(t))))), plus FTP-1's proprioception half."""
+        if not self.cfg.uses_adarms:
+            return None
+        emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
+        cond = nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(emb))))
+        if self.cfg.proprio_in_adarms:
+            from ftp1_jax.models import ftp1_parts
+
+            cond = ftp1_parts.proprio_condition(self, obs, cond)
+        return cond
+
+    def embed_suffix(
+        self, obs: Observation, noisy_actions: jax.Array, timestep: jax.Array
+    ) -> tuple[attention.Segment, jax.Array | None]:
+        """noisy_actions [B, AH, AD], timestep [B] -> (suffix segment, adaRMS condition [B, C] or None)."""
+        first = self.suffix_first_block
+        action_tokens = self.action_in_proj(noisy_actions)
+        b, ah = noisy_actions.shape[:2]
+        if self.cfg.uses_adarms:
+            blocks = np.full(ah, first, np.int32)
+            seg = attention.Segment(action_tokens, jnp.ones((b, ah), bool), blocks)
+            return seg, self.time_condition(obs, timestep)
+        # pi0: a state token (own block), then action tokens mixed with the time embedding.
+        state_token = self.state_proj(obs.state)[:, None, :]
+        time_emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
+        time_tokens = jnp.broadcast_to(time_emb[:, None, :], action_tokens.shape)
+        mixed = self.action_time_mlp_out(
+            nnx.swish(self.action_time_mlp_in(jnp.concatenate([action_tokens, time_tokens], axis=-1)))
+        )
+        tokens = jnp.concatenate([state_token, mixed], axis=1)
+        blocks = np.concatenate([[first], np.full(ah, first + 1)]).astype(np.int32)
+        return attention.Segment(tokens, jnp.ones((b, ah + 1), bool), blocks), None
+
+    # --- forward passes --------------------------------------------------------------------------------------------
+    def _streams(self, prefix, tactile, suffix) -> list[jax.Array | None]:
+        by_name = {"vlm": prefix, "tactile": tactile, "action": suffix}
+        return [None if by_name[n] is None else by_name[n].tokens for n in self.expert_names]
+
+    def _conds(self, cond: jax.Array | None) -> list[jax.Array | None]:
+        return [cond if n == "action" else None for n in self.expert_names]
+
+    def velocity_full(self, obs: Observation, x_t: jax.Array, timestep: jax.Array) -> jax.Array:
+        """One joint forward pass over [prefix | tactile | suffix]. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD]."""
+        prefix = self.embed_prefix(obs)
+        tactile = self.embed_tactile(obs)
+        suffix, cond = self.embed_suffix(obs, x_t, timestep)
+        segments = [s for s in (prefix, tactile, suffix) if s is not None]
+        full = attention.concat_segments(segments)
+        mask = attention.make_attention_mask(full.blocks, full.blocks, full.valid, full.valid, self.block_table())
+        positions = attention.positions_from_valid(full.valid)
+        outs, _ = self.llm(self._streams(prefix, tactile, suffix), positions, mask, self._conds(cond))
+        return self.action_out_proj(outs[-1][:, -self.action_horizon :]).astype(jnp.float32)
+
+    def fill_cache(self, obs: Observation) -> tuple[gemma.KVCache, attention.Segment]:
+        """Prefix (and tactile) pass: their KV cache, computed once per observation, plus the cached layout."""
+        prefix = self.embed_prefix(obs)
+        tactile = self.embed_tactile(obs)
+        cached = attention.concat_segments([s for s in (prefix, tactile) if s is not None])
+        mask = attention.make_attention_mask(
+            cached.blocks, cached.blocks, cached.valid, cached.valid, self.block_table()
+        )
+        positions = attention.positions_from_valid(cached.valid)
+        _, kv_cache = self.llm(self._streams(prefix, tactile, None), positions, mask)
+        # Keep only what the suffix needs to know about the cached tokens (their validity and blocks).
+        layout = attention.Segment(jnp.zeros(cached.valid.shape + (0,)), cached.valid, cached.blocks)
+        return kv_cache, layout
+
+    def velocity_cached(
+        self, obs: Observation, kv_cache: gemma.KVCache, cached: attention.Segment, x_t: jax.Array, timestep: jax.Array
+    ) -> jax.Array:
+        """Action-expert-only pass against the cached prefix/tactile keys. Returns v [B, AH, AD]."""
+        suffix, cond = self.embed_suffix(obs, x_t, timestep)
+        table = self.block_table()
+        mask = jnp.concatenate(
+            [
+                attention.make_attention_mask(suffix.blocks, cached.blocks, suffix.valid, cached.valid, table),
+                attention.make_attention_mask(suffix.blocks, suffix.blocks, suffix.valid, suffix.valid, table),
+            ],
+            axis=-1,
+        )
+        positions = attention.positions_from_valid(suffix.valid, offset=jnp.sum(cached.valid, axis=-1))
+        streams = [suffix.tokens if n == "action" else None for n in self.expert_names]
+        outs, _ = self.llm(streams, positions, mask, self._conds(cond), kv_cache=kv_cache)
+        return self.action_out_proj(outs[-1][:, -self.action_horizon :]).astype(jnp.float32)
+
+    # --- training and sampling -------------------------------------------------------------------------------------
+    def flow_loss(self, obs: Observation, actions: jax.Array, noise: jax.Array, time: jax.Array) -> jax.Array:
+        """Per-element squared error (v - u)² [B, AH, AD] for given noise [B, AH, AD] and time [B]."""
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * actions
+        v_t = self.velocity_full(obs, x_t, time)
+        return jnp.square(v_t - (noise - actions))
+
+    def compute_loss(
+        self, rng: jax.Array, obs: Observation, actions: jax.Array, *, train: bool = False
+    ) -> jax.Array:
+        """openpi's loss: draws noise and t from ``rng``; returns the per-step loss mean((v - u)², -1), [B, AH]."""
+        del train  # no augmentation or dropout in the model itself
+        _, noise_rng, time_rng = jax.random.split(rng, 3)
+        noise = jax.random.normal(noise_rng, actions.shape)
+        time = sample_flow_time(time_rng, actions.shape[:-2])
+        return jnp.mean(self.flow_loss(obs, actions, noise, time), axis=-1)
+
+    def masked_loss(
+        self, rng: jax.Array, obs: Observation, actions: jax.Array, action_mask: jax.Array
+    ) -> jax.Array:
+        """FTP-1's loss: sum((v - u)² · mask) / max(sum(mask), 1) over the batch. action_mask broadcasts to actions."""
+        _, noise_rng, time_rng = jax.random.split(rng, 3)
+        noise = jax.random.normal(noise_rng, actions.shape)
+        time = sample_flow_time(time_rng, actions.shape[:-2])
+        return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
+
+    def sample_actions(
+        self, rng: jax.Array, obs: Observation, *, num_steps: int = 10, noise: jax.Array | None = None
+    ) -> jax.Array:
+        """Euler integration from t = 1 (noise) to 0 with the prefix/tactile KV cache. Returns [B, AH, AD]."""
+        b = obs.batch_size
+        if noise is None:
+            noise = jax.random.normal(rng, (b, self.action_horizon, self.action_dim))
+        dt = -1.0 / num_steps
+        kv_cache, cached = self.fill_cache(obs)
+
+        def step(carry):
+            x_t, time = carry
+            v_t = self.velocity_cached(obs, kv_cache, cached, x_t, jnp.broadcast_to(time, (b,)))
+            return x_t + dt * v_t, time + dt
+
+        x_0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise.astype(jnp.float32), jnp.float32(1.0)))
+        return x_0
+
+
+def masked_mse(sq_err: jax.Array, mask: jax.Array) -> jax.Array:
+    """sum(sq_err · mask) / max(sum(mask), 1) with mask broadcast to sq_err's shape. Returns a scalar."""
+    mask = jnp.broadcast_to(mask.astype(sq_err.dtype), sq_err.shape)
+    return jnp.sum(sq_err * mask) / jnp.maximum(jnp.sum(mask), 1.0)

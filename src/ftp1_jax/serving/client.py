@@ -1,0 +1,126 @@
+"""A small synchronous websocket client that behaves like a local ``BasePolicy``.
+
+It talks to ``WebsocketPolicyServer`` and to openpi's server alike (same msgpack-numpy frames, metadata on
+connect). Error replies, binary (ours) or text (openpi's), raise ``ServerError``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import websockets
+from websockets.sync.client import ClientConnection
+from websockets.sync.client import connect
+
+from ftp1_jax.policies.base import PolicyInputSpec
+from ftp1_jax.policies.base import validate_observation
+from ftp1_jax.serving import msgpack_numpy
+from ftp1_jax.serving.protocol import INPUT_SPEC_METADATA_KEY
+from ftp1_jax.serving.protocol import ServerError
+from ftp1_jax.serving.protocol import is_error_reply
+
+logger = logging.getLogger("ftp1_jax.serving")
+
+
+class WebsocketClientPolicy:
+    """Connect to a policy server; ``infer(obs)`` sends one observation and returns the reply dict.
+
+    Args:
+      host: server host, or a full ``ws://`` / ``wss://`` URI (then ``port`` is ignored).
+      port: server port.
+      api_key: sent as ``Authorization: Api-Key <key>`` (as openpi-client does); our server ignores it.
+      connect_timeout: keep retrying the connection for this many seconds before raising ``ConnectionError``
+        (openpi-client retries forever; a robot loop usually prefers a bounded wait).
+      retry_interval: seconds between connection attempts.
+      validate: check observations against the server's input spec (from its metadata) before sending.
+
+    One request is in flight at a time per client (calls from several threads are serialised); open one
+    client per thread for concurrency.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = 8000,
+        *,
+        api_key: str | None = None,
+        connect_timeout: float = 30.0,
+        retry_interval: float = 0.5,
+        validate: bool = False,
+    ):
+        if host.startswith(("ws://", "wss://")):
+            self._uri = host
+        else:
+            self._uri = f"ws://{host}" + (f":{port}" if port is not None else "")
+        self._api_key = api_key
+        self._lock = threading.Lock()
+        self._ws, self._metadata = self._connect(connect_timeout, retry_interval)
+        spec = self._metadata.get(INPUT_SPEC_METADATA_KEY) if isinstance(self._metadata, dict) else None
+        self._input_spec = PolicyInputSpec.from_dict(spec) if spec is not None else None
+        self._validate = validate
+
+    def _connect(self, timeout: float, retry_interval: float) -> tuple[ClientConnection, dict]:
+        headers = {"Authorization": f"Api-Key {self._api_key}"} if self._api_key else None
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                ws = connect(
+                    self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=timeout
+                )
+                break
+            except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
+                if time.monotonic() + retry_interval > deadline:
+                    raise ConnectionError(
+                        f"WebsocketClientPolicy: no policy server at {self._uri} after {timeout} s "
+                        f"({type(exc).__name__}: {exc})"
+                    ) from exc
+                logger.info("waiting for policy server at %s ...", self._uri)
+                time.sleep(retry_interval)
+        first = ws.recv()
+        if isinstance(first, str):
+            ws.close()
+            raise ServerError("TextFrame", f"expected a binary metadata frame on connect, found text: {first!r:.500}")
+        metadata = msgpack_numpy.unpackb(first)
+        return ws, metadata
+
+    @property
+    def metadata(self) -> dict:
+        """The metadata the server sent on connect."""
+        return self._metadata
+
+    def get_server_metadata(self) -> dict:
+        """openpi-client's name for ``metadata``."""
+        return self._metadata
+
+    @property
+    def input_spec(self) -> PolicyInputSpec | None:
+        """The server policy's input spec, if its metadata carries one."""
+        return self._input_spec
+
+    def infer(self, obs: dict) -> dict:
+        """Send ``obs``, wait for the reply; raise ``ServerError`` on an error reply."""
+        if self._validate and self._input_spec is not None:
+            validate_observation(obs, self._input_spec)
+        frame = msgpack_numpy.packb(obs)
+        with self._lock:
+            self._ws.send(frame)
+            reply = self._ws.recv()
+        if isinstance(reply, str):
+            raise ServerError("TextFrame", reply)
+        decoded = msgpack_numpy.unpackb(reply)
+        if is_error_reply(decoded):
+            raise ServerError.from_reply(decoded)
+        return decoded
+
+    def close(self) -> None:
+        """Close the connection."""
+        self._ws.close()
+
+    def __enter__(self) -> WebsocketClientPolicy:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

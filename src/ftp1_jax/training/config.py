@@ -1,0 +1,454 @@
+"""Training configuration: a frozen-dataclass schema, named TOML configs with `base` inheritance, and
+`--a.b=value` command-line overrides parsed by the schema's field types.
+
+Named configs live in `configs/train/<name>.toml`. Each file states only what differs from its `base`.
+The `model` and `data` sections are typed by their owners (`ftp1_jax.models.config.ModelConfig` and
+`ftp1_jax.data.config.DataConfig`); they are resolved lazily through `SECTION_TYPES`, and a caller (a test,
+say) may pass other section types to `get_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib
+import json
+import pathlib
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from collections.abc import Sequence
+from typing import Any
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[3]
+CONFIG_DIR = REPO_ROOT / "configs" / "train"
+
+# Where the owner-typed sections come from ("module:attribute"); one line each to re-point.
+SECTION_TYPES: dict[str, str] = {
+    "model": "ftp1_jax.models.config:ModelConfig",
+    "data": "ftp1_jax.data.config:DataConfig",
+}
+
+
+class ConfigError(ValueError):
+    """A config name, field, value or file that the schema rejects."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """AdamW with PyTorch semantics (per-parameter step counts; untouched parameters are skipped)."""
+
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    clip_global_norm: float = 1.0
+    # Regexes (re.search on the slash path) of parameters that get no weight decay. FTP-1 decays all.
+    no_weight_decay: tuple[str, ...] = ()
+    # None disables the EMA copy of the trainable parameters.
+    ema_decay: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    """Linear warmup from 0 to `peak_lr`, then cosine decay to `decay_lr` at `decay_steps`."""
+
+    warmup_steps: int = 1000
+    peak_lr: float = 1e-4
+    decay_lr: float = 5e-5
+    decay_steps: int | None = None  # None: the run's num_train_steps
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointConfig:
+    save_interval: int = 1000
+    max_to_keep: int = 1  # the last K
+    keep_period: int | None = 5000  # also keep every step divisible by this
+    async_save: bool = True
+    export_params: bool = True  # write a params-only export at the end of the run
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardingConfig:
+    """A (data, fsdp) mesh and the logical-axis rules that place parameters on it.
+
+    `param_rules`: ordered (regex, axes) pairs matched with re.search against each parameter's slash path;
+    the first match wins. `axes` is a comma-separated list of logical axis names, one per array dim ("" or
+    "_" for a dim that is never sharded), or "auto" (shard the largest dim divisible by the fsdp size when
+    the array has at least `min_shard_bytes`), or "replicated".
+    `logical_rules`: (logical axis, mesh axis) pairs; a mesh axis of "" means replicated.
+    """
+
+    data: int = -1  # -1: all devices not used by fsdp
+    fsdp: int = 1
+    compute_dtype: str = "float32"  # dtype of the gathered compute copy of the weights
+    distributed: bool = False  # call jax.distributed.initialize() (multi-host)
+    min_shard_bytes: int = 4 * 2**20
+    param_rules: tuple[tuple[str, str], ...] = ((".*", "auto"),)
+    logical_rules: tuple[tuple[str, str], ...] = (
+        ("embed", "fsdp"),
+        ("mlp", "fsdp"),
+        ("heads", ""),
+        ("kv_heads", ""),
+        ("head_dim", ""),
+        ("vocab", "fsdp"),
+        ("layers", ""),
+        ("tactile_slot", ""),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class LoggingConfig:
+    log_interval: int = 100
+    tensorboard: bool = True
+    progress_bar: bool = True
+    wandb: bool = False
+    wandb_project: str = "ftp1_jax"
+
+
+@dataclasses.dataclass(frozen=True)
+class InitConfig:
+    """Where the initial weights come from and which parameters train.
+
+    Patterns are regexes matched with re.search against slash paths such as `tactile/encoders/gelsight/...`.
+    """
+
+    pi05_checkpoint: str = ""  # pi0.5 weights for the VLM and action expert
+    ftp1_checkpoint: str = ""  # an FTP-1 params export (scripts/train.py writes one per run)
+    t3_checkpoint: str = ""  # T3 trunk + encoders, for the shared image trunk
+    freeze: tuple[str, ...] = ()  # parameters that do not train
+    reinit: tuple[str, ...] = ()  # parameters kept at their fresh init although a checkpoint has them
+    allow_missing: tuple[str, ...] = ()  # parameters a checkpoint may lack (they keep their fresh init)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    name: str
+    model: Any
+    data: Any
+    exp_name: str = "default"
+    seed: int = 42
+    batch_size: int = 32  # global: num_devices x per-device batch; each device's rows share one domain
+    num_train_steps: int = 30_000
+    checkpoint_dir: str = ""  # the run directory; "" -> runs/<name>/<exp_name>
+    resume: bool = False
+    overwrite: bool = False
+    optimizer: OptimizerConfig = OptimizerConfig()
+    schedule: ScheduleConfig = ScheduleConfig()
+    checkpoint: CheckpointConfig = CheckpointConfig()
+    sharding: ShardingConfig = ShardingConfig()
+    logging: LoggingConfig = LoggingConfig()
+    init: InitConfig = InitConfig()
+
+    def __post_init__(self) -> None:
+        if self.resume and self.overwrite:
+            raise ConfigError(f"config {self.name!r}: --resume and --overwrite exclude each other; pick one")
+        if self.batch_size <= 0 or self.num_train_steps <= 0:
+            raise ConfigError(
+                f"config {self.name!r}: batch_size and num_train_steps must be positive, found "
+                f"batch_size={self.batch_size}, num_train_steps={self.num_train_steps}"
+            )
+
+    @property
+    def run_dir(self) -> pathlib.Path:
+        """The run directory: checkpoints/, metrics.jsonl, tensorboard/, export/."""
+        return pathlib.Path(self.checkpoint_dir or f"runs/{self.name}/{self.exp_name}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Section types
+
+
+def _import_type(spec: str) -> type:
+    module_name, _, attr = spec.partition(":")
+    try:
+        return getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"section type {spec!r} is not importable ({err})") from err
+
+
+def resolve_section_types(section_types: Mapping[str, type] | None = None) -> dict[str, type]:
+    """The classes of the owner-typed sections: `section_types` entries win over `SECTION_TYPES`."""
+    given = dict(section_types or {})
+    return {name: given[name] if name in given else _import_type(spec) for name, spec in SECTION_TYPES.items()}
+
+
+def _schema_types(section_types: Mapping[str, type]) -> dict[str, Any]:
+    hints = typing.get_type_hints(TrainConfig)
+    hints.update(section_types)
+    return hints
+
+
+# ----------------------------------------------------------------------------------------------------
+# TOML loading
+
+
+def available_configs(config_dir: pathlib.Path = CONFIG_DIR) -> list[str]:
+    """Names of the TOML configs in `config_dir`."""
+    return sorted(p.stem for p in config_dir.glob("*.toml"))
+
+
+def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _deep_merge(dict(out[key]), value)
+        else:
+            out[key] = value
+    return out
+
+
+def _load_toml_chain(name: str, config_dir: pathlib.Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    if name in seen:
+        raise ConfigError(f"config inheritance cycle: {' -> '.join((*seen, name))}")
+    path = config_dir / f"{name}.toml"
+    if not path.is_file():
+        names = available_configs(config_dir)
+        close = difflib.get_close_matches(name, names, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"no training config named {name!r} in {config_dir} (have: {', '.join(names)}).{hint}")
+    with path.open("rb") as f:
+        try:
+            raw = tomllib.load(f)
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{path}: invalid TOML ({err})") from err
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    return _deep_merge(_load_toml_chain(base, config_dir, (*seen, name)), raw)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Typed construction
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _unknown_field(where: str, key: str, known: Sequence[str]) -> ConfigError:
+    close = difflib.get_close_matches(key, list(known), n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    return ConfigError(f"unknown config field {where + key!r} (known here: {', '.join(known)}).{hint}")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check/convert a TOML or JSON value to the annotated type `tp`."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise ConfigError(f"{where}: expected one of {typing.get_args(tp)}, found {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(f"{where}: {value!r} fits none of {tp} ({'; '.join(errors)})")
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list for {tp}, found {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{where}: expected {len(args)} items for {tp}, found {value!r}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if _is_dataclass_type(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: expected a table for {tp.__name__}, found {value!r}")
+        return _build_dataclass(tp, value, where + ".")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, found {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, found {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, found {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, found {value!r}")
+        return value
+    if isinstance(tp, type) and not isinstance(value, tp):
+        raise ConfigError(f"{where}: expected {tp.__name__}, found {value!r}")
+    return value
+
+
+def _build_dataclass(cls: type, values: Mapping[str, Any], where: str) -> Any:
+    fields = _field_types(cls)
+    unknown = [k for k in values if k not in fields]
+    if unknown:
+        raise _unknown_field(where, unknown[0], list(fields))
+    kwargs = {k: _coerce(v, fields[k], where + k) for k, v in values.items()}
+    from_dict = getattr(cls, "from_dict", None)
+    if callable(from_dict):
+        return from_dict(kwargs)
+    return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Command-line overrides
+
+
+def _parse_cli_value(text: str, tp: Any, where: str) -> Any:
+    """Parse the text of `--where=text` as the annotated type `tp`."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Literal:
+        for choice in typing.get_args(tp):
+            if str(choice) == text:
+                return choice
+        raise ConfigError(f"--{where}={text}: expected one of {typing.get_args(tp)}")
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if text.lower() in ("none", "null") and type(None) in args:
+            return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _parse_cli_value(text, arg, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"--{where}={text}: not a valid {tp}")
+    if tp is bool:
+        low = text.lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"--{where}={text}: expected true or false")
+    if tp is int:
+        try:
+            return int(text.replace("_", ""))
+        except ValueError:
+            raise ConfigError(f"--{where}={text}: expected an integer") from None
+    if tp is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"--{where}={text}: expected a number") from None
+    if origin is tuple:
+        if text.startswith("["):
+            try:
+                return json.loads(text)
+            except json.JSONDecodeError as err:
+                raise ConfigError(f"--{where}={text}: invalid JSON list ({err})") from err
+        return [t for t in text.split(",") if t] if text else []
+    if tp is str or tp is Any or tp is pathlib.Path:
+        return text
+    raise ConfigError(f"--{where}: fields of type {tp} cannot be set from the command line")
+
+
+def _field_type_at(path: Sequence[str], schema: Mapping[str, Any]) -> Any:
+    fields: Mapping[str, Any] = schema
+    tp: Any = None
+    for i, key in enumerate(path):
+        if key not in fields:
+            raise _unknown_field(".".join(path[:i]) + ("." if i else ""), key, list(fields))
+        tp = fields[key]
+        if i < len(path) - 1:
+            if not _is_dataclass_type(tp):
+                raise ConfigError(f"config field {'.'.join(path[: i + 1])!r} is a value, not a section")
+            fields = _field_types(tp)
+    if _is_dataclass_type(tp):
+        raise ConfigError(f"config field {'.'.join(path)!r} is a section; set its fields one by one")
+    return tp
+
+
+def parse_overrides(args: Sequence[str]) -> dict[str, str]:
+    """`["--a.b=1", ...]` -> `{"a.b": "1"}`; rejects anything else."""
+    out: dict[str, str] = {}
+    for arg in args:
+        if not arg.startswith("--") or "=" not in arg:
+            raise ConfigError(f"expected an override of the form --field=value, found {arg!r}")
+        key, _, value = arg[2:].partition("=")
+        if key in out:
+            raise ConfigError(f"--{key} given twice ({out[key]!r} and {value!r})")
+        out[key] = value
+    return out
+
+
+def _apply_overrides(
+    raw: dict[str, Any], overrides: Mapping[str, str], schema: Mapping[str, Any]
+) -> dict[str, Any]:
+    for dotted, text in overrides.items():
+        path = dotted.split(".")
+        tp = _field_type_at(path, schema)
+        node = raw
+        for key in path[:-1]:
+            node = node.setdefault(key, {})
+        node[path[-1]] = _parse_cli_value(text, tp, dotted)
+    return raw
+
+
+def get_config(
+    name: str,
+    overrides: Mapping[str, str] | None = None,
+    *,
+    section_types: Mapping[str, type] | None = None,
+    config_dir: pathlib.Path = CONFIG_DIR,
+) -> TrainConfig:
+    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides, validate."""
+    raw = _load_toml_chain(name, config_dir)
+    raw.setdefault("name", name)
+    if raw["name"] != name:
+        raise ConfigError(f"{config_dir / (name + '.toml')}: sets name={raw['name']!r}; the name is the file stem")
+    resolved = resolve_section_types(section_types)
+    schema = _schema_types(resolved)
+    raw = _apply_overrides(raw, overrides or {}, schema)
+    for section in resolved:
+        raw.setdefault(section, {})
+    unknown = [k for k in raw if k not in schema]
+    if unknown:
+        raise _unknown_field("", unknown[0], list(schema))
+    kwargs = {k: _coerce(v, schema[k], k) for k, v in raw.items()}
+    return TrainConfig(**kwargs)
+
+
+def parse_cli(
+    argv: Sequence[str], *, section_types: Mapping[str, type] | None = None, config_dir: pathlib.Path = CONFIG_DIR
+) -> TrainConfig:
+    """`["--config=NAME", "--a.b=v", ...]` -> TrainConfig."""
+    overrides = parse_overrides(argv)
+    name = overrides.pop("config", None)
+    if not name:
+        raise ConfigError(f"--config=NAME is required; available: {', '.join(available_configs(config_dir))}")
+    return get_config(name, overrides, section_types=section_types, config_dir=config_dir)
+
+
+def _to_jsonable(obj: Any) -> Any:
+    to_dict = getattr(obj, "to_dict", None)
+    if callable(to_dict) and not isinstance(obj, type):
+        return _to_jsonable(to_dict())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_to_jsonable(v) for v in obj]
+    return obj
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """The resolved config as JSON-able nested dicts (saved beside every checkpoint)."""
+    return _to_jsonable(config)
