@@ -64,7 +64,13 @@ class ModelConfig:
     tactile_sensors: tuple[TactileSensorConfig, ...] = ()
     tactile_token_dim: int | None = None
     t3: dict = dataclasses.field(
-        default_factory=lambda: {"width": 768, "num_heads": 12, "encoder_depth": 3, "trunk_depth": 9, "patch": 16}
+        default_factory=lambda: {
+            "width": 768,
+            "num_heads": 12,
+            "encoder_depth": 3,
+            "trunk_depth": 9,
+            "patch": 16,
+        }
     )
     fourier_dim: int = 8
 
@@ -72,7 +78,9 @@ class ModelConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
         sensors = tuple(
-            s if isinstance(s, TactileSensorConfig) else TactileSensorConfig(s["sensor"], s["type"], tuple(s["shape"]))
+            s
+            if isinstance(s, TactileSensorConfig)
+            else TactileSensorConfig(s["sensor"], s["type"], tuple(s["shape"]))
             for s in self.tactile_sensors
         )
         object.__setattr__(self, "tactile_sensors", sensors)
@@ -116,7 +124,9 @@ class ModelConfig:
 
     @property
     def siglip(self) -> siglip.SiglipConfig:
-        return siglip.get_siglip_config(self.siglip_variant, image_size=self.image_size, **self.siglip_overrides)
+        return siglip.get_siglip_config(
+            self.siglip_variant, image_size=self.image_size, **self.siglip_overrides
+        )
 
     @property
     def adarms_cond_dim(self) -> int:
@@ -162,7 +172,9 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
-        out["tactile_sensors"] = [dict(sensor=s.sensor, type=s.type, shape=list(s.shape)) for s in self.tactile_sensors]
+        out["tactile_sensors"] = [
+            dict(sensor=s.sensor, type=s.type, shape=list(s.shape)) for s in self.tactile_sensors
+        ]
         out["image_keys"] = list(self.image_keys)
         return out
 

@@ -41,7 +41,9 @@ class GemmaConfig:
 
     def __post_init__(self) -> None:
         if self.num_heads % self.num_kv_heads:
-            raise ValueError(f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}")
+            raise ValueError(
+                f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}"
+            )
 
 
 GEMMA_VARIANTS: dict[str, GemmaConfig] = {
@@ -61,7 +63,9 @@ def get_gemma_config(variant: str | GemmaConfig | dict) -> GemmaConfig:
     try:
         return GEMMA_VARIANTS[variant]
     except KeyError:
-        raise ValueError(f"unknown Gemma variant {variant!r}; expected one of {sorted(GEMMA_VARIANTS)}") from None
+        raise ValueError(
+            f"unknown Gemma variant {variant!r}; expected one of {sorted(GEMMA_VARIANTS)}"
+        ) from None
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -98,7 +102,11 @@ class RMSNorm(nnx.Module):
         self.adaptive = cond_dim is not None
         if self.adaptive:
             self.modulation = nnx.Linear(
-                cond_dim, 3 * width, kernel_init=nnx.initializers.zeros, bias_init=nnx.initializers.zeros, rngs=rngs
+                cond_dim,
+                3 * width,
+                kernel_init=nnx.initializers.zeros,
+                bias_init=nnx.initializers.zeros,
+                rngs=rngs,
             )
         else:
             self.scale = nnx.Param(jnp.zeros((width,), jnp.float32))
@@ -111,7 +119,9 @@ class RMSNorm(nnx.Module):
         if not self.adaptive:
             return (normed * (1 + self.scale[...])).astype(dtype), None
         if cond is None:
-            raise ValueError("adaptive RMSNorm needs a condition vector (adarms_cond) for this expert; got None")
+            raise ValueError(
+                "adaptive RMSNorm needs a condition vector (adarms_cond) for this expert; got None"
+            )
         kernel = self.modulation.kernel[...].astype(dtype)
         bias = self.modulation.bias[...].astype(dtype)
         modulation = (cond.astype(dtype) @ kernel + bias)[:, None, :]
@@ -227,7 +237,9 @@ class Block(nnx.Module):
             k = jnp.concatenate([kv_cache[0].astype(k.dtype), k], axis=1)
             v = jnp.concatenate([kv_cache[1].astype(v.dtype), v], axis=1)
         if mask.shape != (q.shape[0], q.shape[1], k.shape[1]):
-            raise ValueError(f"attention mask has shape {mask.shape}; expected (B, T, S) = {q.shape[:2] + k.shape[1:2]}")
+            raise ValueError(
+                f"attention mask has shape {mask.shape}; expected (B, T, S) = {q.shape[:2] + k.shape[1:2]}"
+            )
         encoded = attention_weights_einsum(q, k, v, mask)
 
         out: list[jax.Array | None] = []
@@ -249,7 +261,9 @@ class Embedder(nnx.Module):
     """Token embedding (expert 0 only), scaled by sqrt(width); ``decode`` is the tied output projection."""
 
     def __init__(self, vocab_size: int, width: int, *, rngs: nnx.Rngs):
-        self.input_embedding = nnx.Param(nnx.initializers.normal()(rngs.params(), (vocab_size, width), jnp.float32))
+        self.input_embedding = nnx.Param(
+            nnx.initializers.normal()(rngs.params(), (vocab_size, width), jnp.float32)
+        )
 
     def encode(self, tokens: jax.Array) -> jax.Array:
         """tokens: [B, T] int -> [B, T, D] float32."""
@@ -262,6 +276,7 @@ class Embedder(nnx.Module):
 
 
 KVCache = tuple[jax.Array, jax.Array]  # ([L, B, S, K, H], [L, B, S, K, H])
+
 
 class Transformer(nnx.Module):
     """Multi-expert Gemma: embedder (expert 0), ``depth`` stacked layers (leading axis L), one final norm per expert.
@@ -303,7 +318,9 @@ class Transformer(nnx.Module):
         self.remat_policy = remat_policy
         self.embedder = Embedder(vocab_size, first.width, rngs=rngs)
         self.layers = make_stacked(lambda r: Block(experts, rngs=r), first.depth, rngs)
-        self.final_norms = nnx.Dict({e.name: RMSNorm(e.config.width, e.adarms_cond_dim, rngs=rngs) for e in experts})
+        self.final_norms = nnx.Dict(
+            {e.name: RMSNorm(e.config.width, e.adarms_cond_dim, rngs=rngs) for e in experts}
+        )
 
     @property
     def expert_names(self) -> tuple[str, ...]:
@@ -327,7 +344,9 @@ class Transformer(nnx.Module):
         Returns (per-expert outputs after the final norm, KV cache ([L, B, S, K, H], [L, B, S, K, H])).
         """
         if len(embedded) != len(self.specs):
-            raise ValueError(f"got {len(embedded)} token streams for {len(self.specs)} experts {self.expert_names}")
+            raise ValueError(
+                f"got {len(embedded)} token streams for {len(self.specs)} experts {self.expert_names}"
+            )
         conds = list(adarms_cond) if adarms_cond is not None else [None] * len(self.specs)
         xs = [None if e is None else e.astype(self.dtype) for e in embedded]
         xs, new_cache = scan_stacked(

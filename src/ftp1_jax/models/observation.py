@@ -64,7 +64,9 @@ def resize_with_pad(images: jax.Array, height: int, width: int) -> jax.Array:
     pad_h0, rem_h = divmod(height - new_h, 2)
     pad_w0, rem_w = divmod(width - new_w, 2)
     out = jnp.pad(
-        resized, ((0, 0), (pad_h0, pad_h0 + rem_h), (pad_w0, pad_w0 + rem_w), (0, 0)), constant_values=pad_value
+        resized,
+        ((0, 0), (pad_h0, pad_h0 + rem_h), (pad_w0, pad_w0 + rem_w), (0, 0)),
+        constant_values=pad_value,
     )
     return out if batched else out[0]
 
@@ -76,7 +78,9 @@ def preprocess_images(
     images, masks = {}, {}
     for key in image_keys:
         if key not in obs.images:
-            raise ValueError(f"observation lacks camera {key!r}; it has {sorted(obs.images)} (model expects {image_keys})")
+            raise ValueError(
+                f"observation lacks camera {key!r}; it has {sorted(obs.images)} (model expects {image_keys})"
+            )
         img = obs.images[key]
         if img.dtype == jnp.uint8:
             img = img.astype(jnp.float32) / 127.5 - 1.0

@@ -89,7 +89,12 @@ class _Dense(nnx.Module):
     """A kernel of arbitrary shape applied by einsum, plus a bias over the output axes."""
 
     def __init__(
-        self, kernel_shape: tuple[int, ...], bias_shape: tuple[int, ...], init: nnx.Initializer, *, rngs: nnx.Rngs
+        self,
+        kernel_shape: tuple[int, ...],
+        bias_shape: tuple[int, ...],
+        init: nnx.Initializer,
+        *,
+        rngs: nnx.Rngs,
     ):
         self.kernel = nnx.Param(init(rngs.params(), kernel_shape, jnp.float32))
         self.bias = nnx.Param(jnp.zeros(bias_shape, jnp.float32))
@@ -145,9 +150,16 @@ class Siglip(nnx.Module):
             nnx.initializers.normal(stddev=cfg.width**-0.5)(rngs.params(), (1, cfg.num_patches, cfg.width))
         )
         self.blocks = make_stacked(lambda r: EncoderBlock(cfg, dtype, rngs=r), cfg.depth, rngs)
-        self.final_norm = nnx.LayerNorm(cfg.width, epsilon=1e-6, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+        self.final_norm = nnx.LayerNorm(
+            cfg.width, epsilon=1e-6, dtype=dtype, param_dtype=jnp.float32, rngs=rngs
+        )
         self.head = nnx.Linear(
-            cfg.width, out_width, dtype=dtype, param_dtype=jnp.float32, kernel_init=nnx.initializers.zeros, rngs=rngs
+            cfg.width,
+            out_width,
+            dtype=dtype,
+            param_dtype=jnp.float32,
+            kernel_init=nnx.initializers.zeros,
+            rngs=rngs,
         )
 
     def __call__(self, images: jax.Array) -> jax.Array:

@@ -46,9 +46,15 @@ class VLA(nnx.Module):
         self.action_dim = cfg.action_dim
         self.action_horizon = cfg.action_horizon
         vlm, act = cfg.vlm, cfg.action_expert
-        self.img = siglip.Siglip(cfg.siglip, vlm.width, dtype=cfg.dtype, remat_policy=cfg.remat_policy, rngs=rngs)
+        self.img = siglip.Siglip(
+            cfg.siglip, vlm.width, dtype=cfg.dtype, remat_policy=cfg.remat_policy, rngs=rngs
+        )
         self.llm = gemma.Transformer(
-            cfg.experts(), vocab_size=cfg.vocab_size, dtype=cfg.dtype, remat_policy=cfg.remat_policy, rngs=rngs
+            cfg.experts(),
+            vocab_size=cfg.vocab_size,
+            dtype=cfg.dtype,
+            remat_policy=cfg.remat_policy,
+            rngs=rngs,
         )
         self.action_in_proj = nnx.Linear(cfg.action_dim, act.width, rngs=rngs)
         self.action_out_proj = nnx.Linear(act.width, cfg.action_dim, rngs=rngs)
@@ -167,7 +173,9 @@ class VLA(nnx.Module):
         suffix, cond = self.embed_suffix(obs, x_t, timestep)
         segments = [s for s in (prefix, tactile, suffix) if s is not None]
         full = attention.concat_segments(segments)
-        mask = attention.make_attention_mask(full.blocks, full.blocks, full.valid, full.valid, self.block_table())
+        mask = attention.make_attention_mask(
+            full.blocks, full.blocks, full.valid, full.valid, self.block_table()
+        )
         positions = attention.positions_from_valid(full.valid)
         outs, _ = self.llm(self._streams(prefix, tactile, suffix), positions, mask, self._conds(cond))
         return self.action_out_proj(outs[-1][:, -self.action_horizon :]).astype(jnp.float32)
@@ -187,15 +195,24 @@ class VLA(nnx.Module):
         return kv_cache, layout
 
     def velocity_cached(
-        self, obs: Observation, kv_cache: gemma.KVCache, cached: attention.Segment, x_t: jax.Array, timestep: jax.Array
+        self,
+        obs: Observation,
+        kv_cache: gemma.KVCache,
+        cached: attention.Segment,
+        x_t: jax.Array,
+        timestep: jax.Array,
     ) -> jax.Array:
         """Action-expert-only pass against the cached prefix/tactile keys. Returns v [B, AH, AD]."""
         suffix, cond = self.embed_suffix(obs, x_t, timestep)
         table = self.block_table()
         mask = jnp.concatenate(
             [
-                attention.make_attention_mask(suffix.blocks, cached.blocks, suffix.valid, cached.valid, table),
-                attention.make_attention_mask(suffix.blocks, suffix.blocks, suffix.valid, suffix.valid, table),
+                attention.make_attention_mask(
+                    suffix.blocks, cached.blocks, suffix.valid, cached.valid, table
+                ),
+                attention.make_attention_mask(
+                    suffix.blocks, suffix.blocks, suffix.valid, suffix.valid, table
+                ),
             ],
             axis=-1,
         )
@@ -246,7 +263,9 @@ class VLA(nnx.Module):
             v_t = self.velocity_cached(obs, kv_cache, cached, x_t, jnp.broadcast_to(time, (b,)))
             return x_t + dt * v_t, time + dt
 
-        x_0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise.astype(jnp.float32), jnp.float32(1.0)))
+        x_0, _ = jax.lax.while_loop(
+            lambda c: c[1] >= -dt / 2, step, (noise.astype(jnp.float32), jnp.float32(1.0))
+        )
         return x_0
 
 

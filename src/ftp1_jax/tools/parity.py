@@ -22,11 +22,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("kind", choices=KINDS, help="which fixture format the folder follows")
     parser.add_argument("--fixture", required=True, type=pathlib.Path, help="fixture folder")
     parser.add_argument("--out", required=True, type=pathlib.Path, help="where to write PRED.npz")
+    parser.add_argument(
+        "--given",
+        type=pathlib.Path,
+        default=None,
+        help="openpi only: npz of the explicit noise/time inputs (see ftp1_jax.tools.parity_openpi.GIVEN_KEYS)",
+    )
     args = parser.parse_args(argv)
     if not args.fixture.is_dir():
         parser.error(f"--fixture {args.fixture}: not a directory")
     module = importlib.import_module(f"ftp1_jax.tools.parity_{args.kind}")
-    arrays = module.run(args.fixture, args.out)
+    kwargs = {"given": args.given} if args.given is not None else {}
+    arrays = module.run(args.fixture, args.out, **kwargs)
     print(f"wrote {len(arrays)} arrays to {args.out}")
     return 0
 

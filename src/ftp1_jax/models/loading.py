@@ -1,0 +1,56 @@
+"""Build models from configs and parameter trees (abstractly first, so nothing is allocated twice)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.models.config import ModelConfig
+from ftp1_jax.shared import params_io
+
+
+def abstract_model(cfg: ModelConfig) -> nnx.Module:
+    """The model with ShapeDtypeStruct leaves (``nnx.eval_shape``)."""
+    return nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))
+
+
+def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], jax.ShapeDtypeStruct]:
+    """Flat {path: ShapeDtypeStruct} of every parameter of the model built from ``cfg``."""
+    pure = nnx.to_pure_dict(nnx.state(abstract_model(cfg), nnx.Param))
+    return params_io.flatten(pure)
+
+
+def init_params(cfg: ModelConfig, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
+    """Freshly initialised parameters (flat, numpy)."""
+    model = cfg.create(nnx.Rngs(seed))
+    return {
+        p: np.asarray(v) for p, v in params_io.flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param))).items()
+    }
+
+
+def model_from_params(cfg: ModelConfig, params: dict, *, dtype=None) -> nnx.Module:
+    """Build the model and fill it with ``params`` (nested pure dict or flat {path: array}); shapes are checked.
+
+    ``dtype`` (e.g. jnp.bfloat16) casts every parameter, as openpi's inference loader does.
+    """
+    flat = params if params and isinstance(next(iter(params)), tuple) else params_io.flatten(params)
+    abstract = abstract_model(cfg)
+    graphdef, state = nnx.split(abstract)
+    expected = params_io.flatten(nnx.to_pure_dict(nnx.state(abstract, nnx.Param)))
+    missing = sorted("/".join(p) for p in expected if p not in flat)
+    extra = sorted("/".join(p) for p in flat if p not in expected)
+    if missing or extra:
+        raise ValueError(
+            f"parameter tree does not match the model: missing {missing[:8]}, unexpected {extra[:8]}"
+        )
+    for p, sds in expected.items():
+        if tuple(np.shape(flat[p])) != tuple(sds.shape):
+            raise ValueError(
+                f"parameter {'/'.join(p)}: expected shape {tuple(sds.shape)}, found {np.shape(flat[p])}"
+            )
+    cast = (lambda x: jnp.asarray(x, dtype)) if dtype is not None else (lambda x: jnp.asarray(x, jnp.float32))
+    pure = params_io.unflatten({p: cast(v) for p, v in flat.items()})
+    nnx.replace_by_pure_dict(state, pure)
+    return nnx.merge(graphdef, state)
