@@ -134,3 +134,58 @@ def adarms_rows_for_wider_condition(kernel: np.ndarray, cond_dim: int) -> np.nda
 ADARMS_KERNEL = re.compile(
     r"PaliGemma/llm/(layers/(pre_attention_norm|pre_ffw_norm)_1|final_norm_1)/Dense_0/kernel"
 )
+
+
+_IMG_BLOCK_INV = {v: k for k, v in _IMG_BLOCK.items()}
+
+
+def to_openpi(flat: dict[PathTuple, np.ndarray]) -> dict[str, np.ndarray]:
+    """Inverse of ``convert_openpi`` for pi0/pi0.5 trees: our flat params -> openpi's flat keys (for export/tests)."""
+    out: dict[str, np.ndarray] = {}
+    suffix = {name: ("" if i == 0 else f"_{i}") for i, name in enumerate(OPENPI_EXPERTS)}
+    for path, value in flat.items():
+        head = path[0]
+        if head == "llm" and path[1] == "embedder":
+            key = "PaliGemma/llm/embedder/input_embedding"
+        elif head == "llm" and path[1] == "layers":
+            name, module, *leaf = path[3:]
+            sfx = suffix[name]
+            if module in ("q_einsum", "kv_einsum", "attn_vec_einsum"):
+                key = f"PaliGemma/llm/layers/attn/{module}{sfx}/w"
+            elif module == "mlp":
+                key = f"PaliGemma/llm/layers/mlp{sfx}/{leaf[0]}"
+            else:
+                norm_leaf = "scale" if leaf == ["scale"] else f"Dense_0/{leaf[-1]}"
+                key = f"PaliGemma/llm/layers/{module}{sfx}/{norm_leaf}"
+        elif head == "llm" and path[1] == "final_norms":
+            name, *leaf = path[2:]
+            norm_leaf = "scale" if leaf == ["scale"] else f"Dense_0/{leaf[-1]}"
+            key = f"PaliGemma/llm/final_norm{suffix[name]}/{norm_leaf}"
+        elif head == "img":
+            sub = path[1]
+            if sub == "patch_embed":
+                key = f"PaliGemma/img/embedding/{path[2]}"
+            elif sub == "pos_embed":
+                key = "PaliGemma/img/pos_embedding"
+            elif sub == "blocks":
+                key = f"PaliGemma/img/Transformer/encoderblock/{_IMG_BLOCK_INV[tuple(path[2:-1])]}/{path[-1]}"
+            elif sub == "final_norm":
+                key = f"PaliGemma/img/Transformer/encoder_norm/{path[2]}"
+            else:
+                key = f"PaliGemma/img/head/{path[2]}"
+        elif head in _TOP_LINEARS:
+            key = f"{head}/{path[1]}"
+        else:
+            raise ValueError(f"parameter {'/'.join(path)} has no openpi counterpart")
+        out[key] = np.asarray(value)
+    return out
+
+
+def convert_openpi_checkpoint(src: str | pathlib.Path, dst: str | pathlib.Path, cfg) -> ConversionReport:
+    """Read an openpi checkpoint, convert it for the model ``cfg`` (pi0/pi05 variant) and write ``dst/params``."""
+    from ftp1_jax.models.loading import param_shapes
+
+    flat, report = convert_openpi(read_openpi_params(src), param_shapes(cfg))
+    dst = pathlib.Path(dst)
+    params_io.save_params(dst / "params", params_io.unflatten(flat))
+    return report

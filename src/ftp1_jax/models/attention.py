@@ -17,35 +17,37 @@ sees itself, and the prefix never sees it:
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 
-@dataclasses.dataclass(frozen=True)
+@struct.dataclass
 class Segment:
-    """Tokens of one or more blocks: tokens [B, T, D], valid [B, T] bool, block ids [T] (static ints)."""
+    """Tokens of one or more blocks: tokens [B, T, D], valid [B, T] bool, block ids [T] (static ints, a tuple)."""
 
     tokens: jax.Array
     valid: jax.Array
-    blocks: np.ndarray
+    blocks: tuple[int, ...] = struct.field(pytree_node=False)
 
-    def __post_init__(self) -> None:
-        if self.tokens.shape[:2] != self.valid.shape or self.blocks.shape != (self.tokens.shape[1],):
+    @classmethod
+    def create(cls, tokens: jax.Array, valid: jax.Array, blocks) -> Segment:
+        """Build a segment, checking that tokens [B, T, D], valid [B, T] and blocks [T] agree."""
+        blocks = tuple(int(b) for b in np.asarray(blocks).reshape(-1))
+        if tokens.shape[:2] != valid.shape or len(blocks) != tokens.shape[1]:
             raise ValueError(
-                f"segment shapes disagree: tokens {self.tokens.shape}, valid {self.valid.shape}, "
-                f"blocks {self.blocks.shape}"
+                f"segment shapes disagree: tokens {tokens.shape}, valid {valid.shape}, blocks of length {len(blocks)}"
             )
+        return cls(tokens, valid, blocks)
 
 
 def concat_segments(segments: list[Segment]) -> Segment:
     """Concatenate segments along the sequence axis."""
-    return Segment(
-        tokens=jnp.concatenate([s.tokens for s in segments], axis=1),
-        valid=jnp.concatenate([s.valid for s in segments], axis=1),
-        blocks=np.concatenate([s.blocks for s in segments]),
+    return Segment.create(
+        jnp.concatenate([s.tokens for s in segments], axis=1),
+        jnp.concatenate([s.valid for s in segments], axis=1),
+        np.concatenate([np.asarray(s.blocks, np.int32) for s in segments]),
     )
 
 
@@ -60,8 +62,8 @@ def causal_block_table(num_blocks: int) -> np.ndarray:
 
 
 def make_attention_mask(
-    q_blocks: np.ndarray,
-    k_blocks: np.ndarray,
+    q_blocks,
+    k_blocks,
     q_valid: jax.Array,
     k_valid: jax.Array,
     table: np.ndarray,

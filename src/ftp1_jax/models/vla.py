@@ -113,7 +113,7 @@ class VLA(nnx.Module):
             valid.append(obs.tokenized_prompt_mask.astype(bool))
         tokens = jnp.concatenate([t.astype(self.cfg.dtype) for t in tokens], axis=1)
         valid = jnp.concatenate(valid, axis=1)
-        return attention.Segment(tokens, valid, np.zeros(tokens.shape[1], np.int32))
+        return attention.Segment.create(tokens, valid, np.zeros(tokens.shape[1], np.int32))
 
     def embed_tactile(self, obs: Observation) -> attention.Segment | None:
         """FTP-1: the 48 MTTS slot tokens, block 1 (None for variants without a tactile expert)."""
@@ -122,7 +122,7 @@ class VLA(nnx.Module):
         from ftp1_jax.models import ftp1_parts
 
         tokens, valid = ftp1_parts.tactile_tokens(self, obs)
-        return attention.Segment(tokens, valid, np.ones(tokens.shape[1], np.int32))
+        return attention.Segment.create(tokens, valid, np.ones(tokens.shape[1], np.int32))
 
     def time_condition(self, obs: Observation, timestep: jax.Array) -> jax.Array | None:
         """adaRMS condition [B, C]: swish(out(swish(in(sincos(t))))), plus FTP-1's proprioception half."""
@@ -145,7 +145,7 @@ class VLA(nnx.Module):
         b, ah = noisy_actions.shape[:2]
         if self.cfg.uses_adarms:
             blocks = np.full(ah, first, np.int32)
-            seg = attention.Segment(action_tokens, jnp.ones((b, ah), bool), blocks)
+            seg = attention.Segment.create(action_tokens, jnp.ones((b, ah), bool), blocks)
             return seg, self.time_condition(obs, timestep)
         # pi0: a state token (own block), then action tokens mixed with the time embedding.
         state_token = self.state_proj(obs.state)[:, None, :]
@@ -156,7 +156,7 @@ class VLA(nnx.Module):
         )
         tokens = jnp.concatenate([state_token, mixed], axis=1)
         blocks = np.concatenate([[first], np.full(ah, first + 1)]).astype(np.int32)
-        return attention.Segment(tokens, jnp.ones((b, ah + 1), bool), blocks), None
+        return attention.Segment.create(tokens, jnp.ones((b, ah + 1), bool), blocks), None
 
     # --- forward passes --------------------------------------------------------------------------------------------
     def _streams(self, prefix, tactile, suffix) -> list[jax.Array | None]:
@@ -191,7 +191,7 @@ class VLA(nnx.Module):
         positions = attention.positions_from_valid(cached.valid)
         _, kv_cache = self.llm(self._streams(prefix, tactile, None), positions, mask)
         # Keep only what the suffix needs to know about the cached tokens (their validity and blocks).
-        layout = attention.Segment(jnp.zeros(cached.valid.shape + (0,)), cached.valid, cached.blocks)
+        layout = attention.Segment.create(jnp.zeros(cached.valid.shape + (0,)), cached.valid, cached.blocks)
         return kv_cache, layout
 
     def velocity_cached(

@@ -1,0 +1,80 @@
+"""The PaliGemma tokenizer class on a small sentencepiece model built by the test itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import sentencepiece as spm
+
+from ftp1_jax.models.tokenizer import PaligemmaTokenizer
+from ftp1_jax.models.tokenizer import discretize_state
+
+
+@pytest.fixture(scope="module")
+def sp_model(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sp")
+    corpus = d / "corpus.txt"
+    words = [
+        "pick",
+        "up",
+        "the",
+        "red",
+        "cube",
+        "insert",
+        "the",
+        "peg",
+        "into",
+        "the",
+        "hole",
+        "wipe",
+        "board",
+        "task",
+        "state",
+        "action",
+    ]
+    rng = np.random.default_rng(0)
+    lines = [" ".join(rng.choice(words, 8)) + f" {i % 256}" for i in range(400)]
+    corpus.write_text("\n".join(lines) + "\nTask: , State: ;\nAction: \n")
+    spm.SentencePieceTrainer.train(
+        input=str(corpus),
+        model_prefix=str(d / "tok"),
+        vocab_size=120,
+        bos_id=2,
+        eos_id=1,
+        pad_id=0,
+        unk_id=3,
+        character_coverage=1.0,
+        hard_vocab_limit=False,
+        user_defined_symbols=["\n"],
+        remove_extra_whitespaces=False,
+    )
+    return d / "tok.model"
+
+
+def test_pi0_format(sp_model):
+    tok = PaligemmaTokenizer(sp_model, max_len=32)
+    ids, mask = tok.tokenize("pick_up the red cube\n")
+    n = int(mask.sum())
+    assert ids[0] == 2  # BOS
+    assert np.all(ids[n:] == 0) and not mask[n:].any() and mask[:n].all()
+    sp = spm.SentencePieceProcessor(model_file=str(sp_model))
+    assert list(ids[:n]) == [2, *sp.encode("pick up the red cube"), *sp.encode("\n")]
+    assert tok.detokenize(ids, mask).strip() == "pick up the red cube"
+    assert ids.dtype == np.int32 and ids.shape == (32,)
+
+
+def test_pi05_format_with_discrete_state(sp_model):
+    tok = PaligemmaTokenizer(sp_model, max_len=64)
+    state = np.array([-1.0, -0.5, 0.0, 0.999, 1.0])
+    np.testing.assert_array_equal(discretize_state(state), [0, 64, 128, 255, 255])
+    ids, mask = tok.tokenize("wipe board", state=state)
+    text = tok.detokenize(ids, mask)
+    assert text.rstrip() == "Task: wipe board, State: 0 64 128 255 255;\nAction:"
+
+
+def test_truncation_and_missing_model(sp_model, tmp_path):
+    tok = PaligemmaTokenizer(sp_model, max_len=4)
+    ids, mask = tok.tokenize("pick up the red cube insert the peg")
+    assert mask.all() and ids.shape == (4,)
+    with pytest.raises(FileNotFoundError, match="paligemma_tokenizer.model"):
+        PaligemmaTokenizer(tmp_path / "nope.model")

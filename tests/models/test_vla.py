@@ -1,0 +1,161 @@
+"""Model behaviour on toy configs: cached sampling equals the full forward, layouts as data, loss conventions."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ftp1_jax.models import attention
+from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.vla import masked_mse
+
+
+def _obs(cfg, b=2, seed=0, prompt_len=(5, 3)):
+    rng = np.random.default_rng(seed)
+    s = cfg.image_size
+    images = {k: jnp.asarray(rng.uniform(-1, 1, (b, s, s, 3)), jnp.float32) for k in cfg.image_keys}
+    masks = {k: jnp.asarray([True, i == 0][:b]) for i, k in enumerate(cfg.image_keys)}
+    tokens = rng.integers(3, cfg.vocab_size, (b, cfg.token_len)).astype(np.int32)
+    mask = np.arange(cfg.token_len)[None] < np.asarray(prompt_len[:b])[:, None]
+    tokens = np.where(mask, tokens, 0)
+    return Observation(
+        images=images,
+        image_masks=masks,
+        state=jnp.asarray(rng.standard_normal((b, cfg.action_dim)), jnp.float32),
+        tokenized_prompt=jnp.asarray(tokens),
+        tokenized_prompt_mask=jnp.asarray(mask),
+    )
+
+
+@pytest.fixture(scope="module", params=["pi05_debug", "pi0_debug"])
+def model_and_cfg(request):
+    cfg = get_model_config(request.param)
+    return cfg.create(nnx.Rngs(1)), cfg
+
+
+def test_cached_velocity_equals_full_forward(model_and_cfg):
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.array([0.3, 0.8])
+
+    @jax.jit
+    def both(obs, x_t, t):
+        cache, cached = model.fill_cache(obs)
+        return model.velocity_full(obs, x_t, t), model.velocity_cached(obs, cache, cached, x_t, t)
+
+    full, cached = both(obs, x_t, t)
+    np.testing.assert_allclose(cached, full, atol=2e-5)
+    assert float(jnp.abs(full).max()) > 1e-3  # not trivially zero
+
+
+def test_sampler_equals_uncached_euler_loop(model_and_cfg):
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    noise = jax.random.normal(jax.random.key(2), (2, cfg.action_horizon, cfg.action_dim))
+    sampled = jax.jit(lambda o, n: model.sample_actions(jax.random.key(0), o, num_steps=4, noise=n))(
+        obs, noise
+    )
+    x, t = noise, 1.0
+    full = jax.jit(model.velocity_full)
+    for _ in range(4):
+        x = x + (-0.25) * full(obs, x, jnp.full((2,), t, jnp.float32))
+        t -= 0.25
+    np.testing.assert_allclose(sampled, x, atol=5e-5)
+
+
+def test_prefix_output_ignores_suffix_and_padding(model_and_cfg):
+    """A token's output does not change when a key it must not see changes (layout as data)."""
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    prefix = model.embed_prefix(obs)
+
+    def prefix_out(obs, x_t):
+        prefix = model.embed_prefix(obs)
+        suffix, cond = model.embed_suffix(obs, x_t, jnp.full((2,), 0.5))
+        full = attention.concat_segments([prefix, suffix])
+        mask = attention.make_attention_mask(
+            full.blocks, full.blocks, full.valid, full.valid, model.block_table()
+        )
+        outs, _ = model.llm(
+            [prefix.tokens, suffix.tokens], attention.positions_from_valid(full.valid), mask, [None, cond]
+        )
+        return outs[0], outs[1]
+
+    f = jax.jit(prefix_out)
+    x1 = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
+    x2 = x1 + 3.0
+    p1, s1 = f(obs, x1)
+    p2, s2 = f(obs, x2)
+    valid = np.asarray(prefix.valid)
+    np.testing.assert_allclose(np.asarray(p1)[valid], np.asarray(p2)[valid], atol=1e-6)
+    assert float(jnp.abs(s1 - s2).max()) > 1e-3  # the suffix does see its own change
+    # Changing padded prompt ids (invalid keys) changes no valid output.
+    padded = ~np.asarray(obs.tokenized_prompt_mask)
+    other = jnp.where(padded, 7, obs.tokenized_prompt)
+    p3, s3 = f(dataclasses.replace(obs, tokenized_prompt=other), x1)
+    np.testing.assert_allclose(np.asarray(p3)[valid], np.asarray(p1)[valid], atol=1e-6)
+    np.testing.assert_allclose(s3, s1, atol=1e-6)
+
+
+def test_block_table_matches_openpi_cumsum_rule():
+    ar = np.array([0, 0, 0, 1, 0, 1, 1, 0])
+    valid = jnp.asarray([[1, 1, 0, 1, 1, 1, 1, 1]], bool)
+    blocks = attention.blocks_from_ar_mask(ar)
+    mask = attention.make_attention_mask(blocks, blocks, valid, valid, attention.causal_block_table(4))
+    cumsum = np.cumsum(ar)
+    expected = (
+        (cumsum[None, :] <= cumsum[:, None]) & np.asarray(valid[0])[None, :] & np.asarray(valid[0])[:, None]
+    )
+    np.testing.assert_array_equal(np.asarray(mask[0]), expected)
+    np.testing.assert_array_equal(
+        np.asarray(attention.positions_from_valid(valid))[0], [0, 1, 1, 2, 3, 4, 5, 6]
+    )
+
+
+def test_ftp1_style_table_blocks_prefix_from_tactile():
+    table = np.array([[1, 0, 0], [0, 1, 0], [1, 1, 1]], bool)
+    blocks = np.array([0, 0, 1, 1, 2, 2])
+    valid = jnp.ones((1, 6), bool)
+    mask = np.asarray(attention.make_attention_mask(blocks, blocks, valid, valid, table)[0])
+    assert mask[:2, 2:].sum() == 0  # prefix sees neither tactile nor suffix
+    assert mask[2:4, :2].sum() == 0 and mask[2:4, 4:].sum() == 0  # tactile sees only itself
+    assert mask[4:].all()  # suffix sees everything
+
+
+def test_loss_conventions(model_and_cfg):
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    actions = jax.random.normal(jax.random.key(5), (2, cfg.action_horizon, cfg.action_dim))
+    per_step = jax.jit(lambda r, o, a: model.compute_loss(r, o, a))(jax.random.key(3), obs, actions)
+    assert per_step.shape == (2, cfg.action_horizon)
+    mask = jnp.zeros_like(actions).at[..., :3].set(1.0)
+    sq = jnp.arange(2 * cfg.action_horizon * cfg.action_dim, dtype=jnp.float32).reshape(actions.shape)
+    expected = float(jnp.sum(sq[..., :3]) / (2 * cfg.action_horizon * 3))
+    assert float(masked_mse(sq, mask)) == pytest.approx(expected)
+    assert float(masked_mse(sq, jnp.zeros_like(mask))) == 0.0
+
+
+def test_flow_time_distribution():
+    from ftp1_jax.models.vla import sample_flow_time
+
+    t = np.asarray(sample_flow_time(jax.random.key(0), (20000,)))
+    assert t.min() >= 0.001 and t.max() <= 1.0
+    # Beta(1.5, 1) has mean 0.6 -> 0.6 * 0.999 + 0.001
+    assert abs(t.mean() - (0.6 * 0.999 + 0.001)) < 0.01
+
+
+def test_uint8_and_resized_images_are_accepted(model_and_cfg):
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    big = {k: jnp.full((2, 2 * cfg.image_size, cfg.image_size, 3), 128, jnp.uint8) for k in cfg.image_keys}
+    seg = jax.jit(model.embed_prefix)(dataclasses.replace(obs, images=big))
+    assert seg.tokens.shape[1] == len(cfg.image_keys) * cfg.siglip.num_patches + cfg.token_len
+    with pytest.raises(ValueError, match="lacks camera"):
+        model.embed_prefix(dataclasses.replace(obs, images={}))
