@@ -79,7 +79,7 @@ def test_prefix_output_ignores_suffix_and_padding(model_and_cfg):
     def prefix_out(obs, x_t):
         prefix = model.embed_prefix(obs)
         suffix, cond = model.embed_suffix(obs, x_t, jnp.full((2,), 0.5))
-        full = attention.concat_segments([prefix, suffix])
+        full = attention.concat_layouts([prefix, suffix])
         mask = attention.make_attention_mask(
             full.blocks, full.blocks, full.valid, full.valid, model.block_table()
         )

@@ -42,11 +42,15 @@ class Segment:
         return cls(tokens, valid, blocks)
 
 
-def concat_segments(segments: list[Segment]) -> Segment:
-    """Concatenate segments along the sequence axis."""
+def concat_layouts(segments: list[Segment]) -> Segment:
+    """The layout (validity and blocks) of segments concatenated along the sequence axis.
+
+    Segments of different experts have different widths, so the result carries no tokens (width 0).
+    """
+    valid = jnp.concatenate([s.valid for s in segments], axis=1)
     return Segment.create(
-        jnp.concatenate([s.tokens for s in segments], axis=1),
-        jnp.concatenate([s.valid for s in segments], axis=1),
+        jnp.zeros((*valid.shape, 0)),
+        valid,
         np.concatenate([np.asarray(s.blocks, np.int32) for s in segments]),
     )
 

@@ -73,6 +73,9 @@ class ModelConfig:
         }
     )
     fourier_dim: int = 8
+    # Build the shared T3 image trunk even without an image sensor (None: only when some sensor is of type image),
+    # so that a checkpoint's trunk can be kept for sensors added at fine-tuning.
+    tactile_shared_trunk: bool | None = None
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

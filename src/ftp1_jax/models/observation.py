@@ -6,20 +6,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ftp1_jax.models.tactile import TactileGroup  # (key, values [B,N,*shape], areas [B,N], present [B])
 
-@struct.dataclass
-class TactileGroup:
-    """One tactile group (one sensor on one hand) of a batch.
-
-    values: [B, N, *per_area_shape] float32 (normalised); areas: [B, N] int32 slot ids in 0..47 (left hand +24);
-    present: [B] bool (False where this example has no such group). ``key`` is the tokenizer key
-    ``f"{sensor}_{type}_{'_'.join(shape)}"`` that picks the encoder.
-    """
-
-    values: jax.Array
-    areas: jax.Array
-    present: jax.Array
-    key: str = struct.field(pytree_node=False)
+__all__ = ["Observation", "TactileGroup", "preprocess_images", "resize_with_pad"]
 
 
 @struct.dataclass

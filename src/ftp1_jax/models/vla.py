@@ -172,7 +172,7 @@ class VLA(nnx.Module):
         tactile = self.embed_tactile(obs)
         suffix, cond = self.embed_suffix(obs, x_t, timestep)
         segments = [s for s in (prefix, tactile, suffix) if s is not None]
-        full = attention.concat_segments(segments)
+        full = attention.concat_layouts(segments)
         mask = attention.make_attention_mask(
             full.blocks, full.blocks, full.valid, full.valid, self.block_table()
         )
@@ -184,15 +184,13 @@ class VLA(nnx.Module):
         """Prefix (and tactile) pass: their KV cache, computed once per observation, plus the cached layout."""
         prefix = self.embed_prefix(obs)
         tactile = self.embed_tactile(obs)
-        cached = attention.concat_segments([s for s in (prefix, tactile) if s is not None])
+        cached = attention.concat_layouts([s for s in (prefix, tactile) if s is not None])
         mask = attention.make_attention_mask(
             cached.blocks, cached.blocks, cached.valid, cached.valid, self.block_table()
         )
         positions = attention.positions_from_valid(cached.valid)
         _, kv_cache = self.llm(self._streams(prefix, tactile, None), positions, mask)
-        # Keep only what the suffix needs to know about the cached tokens (their validity and blocks).
-        layout = attention.Segment.create(jnp.zeros(cached.valid.shape + (0,)), cached.valid, cached.blocks)
-        return kv_cache, layout
+        return kv_cache, cached
 
     def velocity_cached(
         self,
