@@ -55,7 +55,9 @@ def _rebuild_tensor(storage: _Storage, offset: int, size: tuple, stride: tuple, 
         return np.array(data[offset], copy=True)
     need = offset + sum((s - 1) * st for s, st in zip(shape, stride)) + 1 if all(shape) else 0
     if need > data.size:
-        raise ValueError(f"tensor of size {shape} stride {stride} offset {offset} overruns its storage ({data.size})")
+        raise ValueError(
+            f"tensor of size {shape} stride {stride} offset {offset} overruns its storage ({data.size})"
+        )
     item = data.dtype.itemsize
     view = np.lib.stride_tricks.as_strided(
         data[offset:], shape=shape, strides=tuple(int(st) * item for st in stride), writeable=False
@@ -112,7 +114,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
 def _torch_load_fallback(path: pathlib.Path) -> dict[str, np.ndarray]:
     try:
-        import torch  # noqa: PLC0415 - optional dependency, only for legacy pickles
+        import torch
     except ImportError as e:
         raise ImportError(
             f"{path}: not a zip-format PyTorch checkpoint; reading legacy torch pickles needs torch: "
@@ -131,8 +133,8 @@ def _torch_load_fallback(path: pathlib.Path) -> dict[str, np.ndarray]:
 def load_state_dict(path: str | pathlib.Path, *, upcast_bf16: bool = True) -> dict[str, np.ndarray]:
     """``torch.save(module.state_dict())`` file -> {key: np.ndarray} (C-contiguous copies, file order).
 
-    bf16 tensors become float32 when ``upcast_bf16``. Raises with the path when the pickle holds
-    anything but tensors in a (possibly nested under ``state_dict``/``model``: no) flat mapping.
+    bf16 tensors become float32 when ``upcast_bf16``. The pickle must be one flat mapping of tensors
+    (no wrapper dict); anything else raises with the path and the offending entry.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -145,7 +147,9 @@ def load_state_dict(path: str | pathlib.Path, *, upcast_bf16: bool = True) -> di
             raise ValueError(f"{path}: expected one <root>/data.pkl in the zip, found {pkls}")
         root = pkls[0].split("/")[0]
         names = set(zf.namelist())
-        byteorder = zf.read(f"{root}/byteorder").decode().strip() if f"{root}/byteorder" in names else "little"
+        byteorder = (
+            zf.read(f"{root}/byteorder").decode().strip() if f"{root}/byteorder" in names else "little"
+        )
         if byteorder not in ("little", "big"):
             raise ValueError(f"{path}: unknown byteorder {byteorder!r}")
         obj = _RestrictedUnpickler(io.BytesIO(zf.read(pkls[0])), zf, root, byteorder, str(path)).load()

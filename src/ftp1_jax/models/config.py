@@ -69,6 +69,7 @@ class ModelConfig:
             "num_heads": 12,
             "encoder_depth": 3,
             "trunk_depth": 9,
+            "mlp_dim": 3072,
             "patch": 16,
         }
     )

@@ -27,6 +27,7 @@ def bank_config(cfg) -> tactile_lib.TactileBankConfig:
         patch_size=t3["patch"],
         image_encoder=tactile_lib.ViTGeometry(depth=t3["encoder_depth"], **vit),
         trunk=tactile_lib.ViTGeometry(depth=t3["trunk_depth"], **vit),
+        shared_trunk=bool(cfg.tactile_shared_trunk),
     )
 
 
@@ -47,8 +48,9 @@ def tactile_tokens(model: nnx.Module, obs) -> tuple[jax.Array, jax.Array]:
     if not groups:
         b = obs.batch_size
         width = model.cfg.tactile_width
-        tokens, valid = jnp.zeros((b, tactile_lib.NUM_TACTILE_SLOTS, width)), jnp.zeros(
-            (b, tactile_lib.NUM_TACTILE_SLOTS), bool
+        tokens, valid = (
+            jnp.zeros((b, tactile_lib.NUM_TACTILE_SLOTS, width)),
+            jnp.zeros((b, tactile_lib.NUM_TACTILE_SLOTS), bool),
         )
     else:
         tokens, valid = model.tactile(groups)

@@ -33,17 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS  # 2 hands x 24 areas; left ids +24
 from ftp1_jax.models.vit import ENCODER_LN_EPS
 from ftp1_jax.models.vit import TRUNK_LN_EPS
 from ftp1_jax.models.vit import T3SensorEncoder
 from ftp1_jax.models.vit import T3Trunk
-
-try:  # the embodiment engineer owns these constants; keep a local copy until the lead unifies.
-    from ftp1_jax.embodiment.unified import AREAS_PER_HAND
-    from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS
-except ImportError:  # pragma: no cover - depends on the other engineer's progress
-    AREAS_PER_HAND = 24  # function areas per hand (FTP-1 single_hand_num_tactile_areas)
-    NUM_TACTILE_SLOTS = 48  # 2 hands x 24; left-hand ids are offset by +24 in the data loader
 
 TACTILE_TYPES = ("image", "matrix", "state", "binary")
 UNIFIED_PROJ_LN_EPS = 1e-5
@@ -53,7 +47,9 @@ UNIFIED_PROJ_LN_EPS = 1e-5
 # --------------------------------------------------------------------------------------------------
 
 
-def fourier_scaling_factors(num_features: int = 8, min_period: float = 1e-3, max_period: float = 1.0) -> np.ndarray:
+def fourier_scaling_factors(
+    num_features: int = 8, min_period: float = 1e-3, max_period: float = 1.0
+) -> np.ndarray:
     """(num_features // 2,) float32 angular frequencies 2*pi/period, periods geometric in [min, max].
 
     Reproduces FTP-1's float32 arithmetic bit for bit (torch's symmetric float32 ``linspace``, then
@@ -245,7 +241,13 @@ class SharedImageTrunk(T3Trunk):
         rngs: nnx.Rngs,
     ):
         super().__init__(
-            width=width, depth=depth, num_heads=num_heads, mlp_dim=mlp_dim, ln_eps=ln_eps, dtype=dtype, rngs=rngs
+            width=width,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_dim=mlp_dim,
+            ln_eps=ln_eps,
+            dtype=dtype,
+            rngs=rngs,
         )
         self.image_proj = _linear(width, token_dim, dtype, rngs) if token_dim is not None else None
 
@@ -271,7 +273,9 @@ class TactileSpec:
 
     def __post_init__(self):
         if self.type not in TACTILE_TYPES:
-            raise ValueError(f"TactileSpec {self.sensor}: type must be one of {TACTILE_TYPES}, found {self.type!r}")
+            raise ValueError(
+                f"TactileSpec {self.sensor}: type must be one of {TACTILE_TYPES}, found {self.type!r}"
+            )
         object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
         if not self.shape:
             raise ValueError(f"TactileSpec {self.sensor}/{self.type}: empty per-area shape")
@@ -319,6 +323,7 @@ class TactileBankConfig:
     patch_size: int = 16
     image_encoder: ViTGeometry = ViTGeometry(768, 3, 12, 3072)
     trunk: ViTGeometry = ViTGeometry(768, 9, 12, 3072)
+    shared_trunk: bool = False  # build the shared image trunk even when no key is an image
     domains: Mapping[str, Mapping[str, TactileEntry]] = dataclasses.field(
         default_factory=dict, hash=False, compare=False
     )
@@ -332,6 +337,11 @@ class TactileBankConfig:
     @property
     def has_image(self) -> bool:
         return any(s.type == "image" for s in self.specs)
+
+    @property
+    def has_shared_trunk(self) -> bool:
+        """Whether the bank holds ``shared_image_trunk`` (some image key, or ``shared_trunk=True``)."""
+        return self.has_image or self.shared_trunk
 
     def spec(self, key: str) -> TactileSpec:
         for s in self.specs:
@@ -359,7 +369,9 @@ def specs_from_list(items: Iterable[tuple[str, str, Sequence[int]] | TactileSpec
     """Plain (sensor, type, per_area_shape) triples -> unique specs in first-seen order."""
     out: dict[str, TactileSpec] = {}
     for item in items:
-        spec = item if isinstance(item, TactileSpec) else TactileSpec(str(item[0]), str(item[1]), tuple(item[2]))
+        spec = (
+            item if isinstance(item, TactileSpec) else TactileSpec(str(item[0]), str(item[1]), tuple(item[2]))
+        )
         out.setdefault(spec.key, spec)
     return tuple(out.values())
 
@@ -466,16 +478,20 @@ class TactileEncoderBank(nnx.Module):
                 )
             elif spec.type == "state":
                 if len(spec.shape) != 1:
-                    raise ValueError(f"state tactile key {spec.key}: per-area shape must be (D,), found {spec.shape}")
+                    raise ValueError(
+                        f"state tactile key {spec.key}: per-area shape must be (D,), found {spec.shape}"
+                    )
                 encoders[spec.key] = StateEncoder(spec.shape[0], d, dtype=dtype, rngs=rngs, **fourier)
             else:
                 if spec.shape != (1,):
-                    raise ValueError(f"binary tactile key {spec.key}: per-area shape must be (1,), found {spec.shape}")
+                    raise ValueError(
+                        f"binary tactile key {spec.key}: per-area shape must be (1,), found {spec.shape}"
+                    )
                 encoders[spec.key] = BinaryEncoder(d, dtype=dtype, rngs=rngs)
         self.encoders = nnx.Dict(encoders)
         self.area_embedding = nnx.Embed(config.num_slots, d, param_dtype=jnp.float32, rngs=rngs)
         self.unified_proj = UnifiedProj(d, dtype=dtype, rngs=rngs)
-        if config.has_image:
+        if config.has_shared_trunk:
             g = config.trunk
             if g.width != config.image_encoder.width:
                 raise ValueError(
@@ -505,7 +521,7 @@ class TactileEncoderBank(nnx.Module):
     def vit_tokens(self, key: str, values: jax.Array) -> jax.Array:
         """Image key: values (B, N, *shape) -> per-sensor T3 ViT tokens (B, N, 1+P, E)."""
         spec = self.config.spec(key)
-        _, chans, layout = image_hwc(spec.shape)
+        _, _, layout = image_hwc(spec.shape)
         b, n = values.shape[:2]
         x = values.reshape(b * n, *spec.shape)
         if layout == "chw":
@@ -546,7 +562,7 @@ class TactileEncoderBank(nnx.Module):
         s, d = self.config.num_slots, self.config.token_dim
         tokens = jnp.zeros((b, s, d), self.dtype)
         valid = jnp.zeros((b, s), bool)
-        for name, g in items:
+        for name, g in items:  # validate everything before any encoder runs
             self._encoder(g.key, f"group {name!r}")
             where = f"group {name!r} (key {g.key})"
             if g.values.shape[0] != b or g.areas.shape[0] != b or tuple(g.present.shape) != (b,):
@@ -562,17 +578,27 @@ class TactileEncoderBank(nnx.Module):
                 raise ValueError(
                     f"{where}: expected values (B, N, {', '.join(map(str, spec.shape))}), found {tuple(g.values.shape)}"
                 )
+            if not isinstance(g.areas, jax.core.Tracer):  # concrete ids: check the range eagerly
+                a = np.asarray(g.areas)
+                if a.size and (a.min() < 0 or a.max() >= s):
+                    raise ValueError(
+                        f"{where}: area ids must be in [0, {s}), found {sorted(set(a.ravel().tolist()))}"
+                    )
+        for _, g in items:
+            n = g.values.shape[1]
             present = jnp.asarray(g.present, bool)
             zeros = jnp.zeros((b, n, d), self.dtype)
             encoded = jax.lax.cond(
                 jnp.any(present),
                 lambda v, key=g.key: self.encode(key, v),
-                lambda v: zeros,
+                lambda v, z=zeros: z,
                 g.values,
             )
             encoded = jnp.where(present[:, None, None], encoded, 0)
-            # absent examples scatter to the out-of-range slot S, which mode="drop" discards
-            areas = jnp.where(present[:, None], jnp.asarray(g.areas, jnp.int32), s)
+            # absent examples (and, under jit, ids outside [0, S), which are checked eagerly otherwise)
+            # scatter to the out-of-range slot S, which mode="drop" discards
+            areas = jnp.asarray(g.areas, jnp.int32)
+            areas = jnp.where(present[:, None] & (areas >= 0) & (areas < s), areas, s)
             rows = jnp.broadcast_to(jnp.arange(b)[:, None], (b, n))
             tokens = tokens.at[rows, areas].set(encoded, mode="drop")
             valid = valid.at[rows, areas].set(True, mode="drop")
@@ -580,7 +606,7 @@ class TactileEncoderBank(nnx.Module):
 
     def assemble(self, tokens: jax.Array, valid: jax.Array) -> jax.Array:
         """(B, S, D_t) scattered tokens -> + area embedding on valid slots (the ``pre_unified`` input)."""
-        emb = self.area_embedding.embedding.value.astype(self.dtype)
+        emb = self.area_embedding.embedding[...].astype(self.dtype)
         return tokens + jnp.where(valid[..., None], emb[None], 0)
 
     def __call__(self, groups: Mapping[str, TactileGroup | tuple]) -> tuple[jax.Array, jax.Array]:

@@ -169,8 +169,8 @@ class T3SensorEncoder(nnx.Module):
         x = self.patch_embed(images.astype(self.dtype))
         b = x.shape[0]
         x = x.reshape(b, -1, self.width)
-        cls = jnp.broadcast_to(self.cls_token.value.astype(self.dtype), (b, 1, self.width))
-        return jnp.concatenate([cls, x], axis=1) + self.pos_embed.value.astype(self.dtype)
+        cls = jnp.broadcast_to(self.cls_token[...].astype(self.dtype), (b, 1, self.width))
+        return jnp.concatenate([cls, x], axis=1) + self.pos_embed[...].astype(self.dtype)
 
     def __call__(self, images: jax.Array) -> jax.Array:
         """images (B, H, W, C) -> tokens (B, 1+P, D) after the last block (no norm)."""

@@ -54,7 +54,9 @@ class ArraySpec:
             except TypeError as exc:
                 raise ValueError(f"ArraySpec.dtypes: {name!r} is not a numpy dtype name") from exc
             if dtype.kind in "OVc":
-                raise ValueError(f"ArraySpec.dtypes: dtype {dtype.name} cannot cross the wire (object/void/complex)")
+                raise ValueError(
+                    f"ArraySpec.dtypes: dtype {dtype.name} cannot cross the wire (object/void/complex)"
+                )
             names.append(dtype.name)
         object.__setattr__(self, "shape", shape)
         object.__setattr__(self, "dtypes", tuple(names))
@@ -86,7 +88,9 @@ class StringSpec:
     def __post_init__(self) -> None:
         if self.choices is not None:
             if isinstance(self.choices, str):
-                raise ValueError(f"StringSpec.choices: expected a collection of strings, found str {self.choices!r}")
+                raise ValueError(
+                    f"StringSpec.choices: expected a collection of strings, found str {self.choices!r}"
+                )
             choices = frozenset(self.choices)
             bad = [c for c in choices if not isinstance(c, str)]
             if bad:
@@ -125,7 +129,9 @@ class PolicyInputSpec:
         fields = dict(self.fields)
         for key, spec in fields.items():
             if not isinstance(key, str) or not key or key.startswith("/") or key.endswith("/"):
-                raise ValueError(f"PolicyInputSpec.fields: expected non-empty '/'-joined str keys, found {key!r}")
+                raise ValueError(
+                    f"PolicyInputSpec.fields: expected non-empty '/'-joined str keys, found {key!r}"
+                )
             if not isinstance(spec, ArraySpec | StringSpec):
                 raise ValueError(
                     f"PolicyInputSpec.fields[{key!r}]: expected ArraySpec or StringSpec, found {type(spec).__name__}"
@@ -149,14 +155,21 @@ class PolicyInputSpec:
                 }
             else:
                 choices = None if spec.choices is None else sorted(spec.choices)
-                out[key] = {"kind": "string", "choices": choices, "label": spec.label, "required": spec.required}
+                out[key] = {
+                    "kind": "string",
+                    "choices": choices,
+                    "label": spec.label,
+                    "required": spec.required,
+                }
         return {"fields": out, "allow_extra": self.allow_extra}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyInputSpec:
         """Inverse of ``to_dict``; raises ``ValueError`` naming the offending key on malformed input."""
         if not isinstance(data, Mapping) or "fields" not in data:
-            raise ValueError(f"PolicyInputSpec.from_dict: expected a mapping with 'fields', found {data!r:.200}")
+            raise ValueError(
+                f"PolicyInputSpec.from_dict: expected a mapping with 'fields', found {data!r:.200}"
+            )
         fields: dict[str, FieldSpec] = {}
         for key, item in data["fields"].items():
             kind = item.get("kind") if isinstance(item, Mapping) else None
@@ -199,14 +212,18 @@ class InputValidationError(ValueError):
 def flatten_observation(obs: Mapping[str, Any]) -> dict[str, Any]:
     """Flatten nested dicts into ``{"a/b": leaf}``; raises ``InputValidationError`` on non-str keys or clashes."""
     if not isinstance(obs, Mapping):
-        raise InputValidationError([Problem("", f"expected the observation to be a dict, found {type(obs).__name__}")])
+        raise InputValidationError(
+            [Problem("", f"expected the observation to be a dict, found {type(obs).__name__}")]
+        )
     flat: dict[str, Any] = {}
     problems: list[Problem] = []
 
     def visit(node: Mapping[Any, Any], prefix: str) -> None:
         for key, value in node.items():
             if not isinstance(key, str):
-                problems.append(Problem(prefix + repr(key), f"expected a str key, found {type(key).__name__}"))
+                problems.append(
+                    Problem(prefix + repr(key), f"expected a str key, found {type(key).__name__}")
+                )
                 continue
             path = prefix + key
             if isinstance(value, Mapping):

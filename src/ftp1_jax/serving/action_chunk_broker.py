@@ -51,9 +51,7 @@ class ActionChunkBroker:
             for key in self._chunk_keys:
                 value = reply.get(key)
                 if not isinstance(value, np.ndarray) or value.ndim < 1 or value.shape[0] < self._horizon:
-                    found = (
-                        f"shape {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
-                    )
+                    found = f"shape {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
                     raise ValueError(
                         f"ActionChunkBroker: reply key {key!r} must be an array with a leading axis of at least "
                         f"{self._horizon} (the action horizon), found {found}"
@@ -61,7 +59,8 @@ class ActionChunkBroker:
             self._chunk = reply
             self._step = 0
         out = {
-            key: (value[self._step] if key in self._chunk_keys else value) for key, value in self._chunk.items()
+            key: (value[self._step] if key in self._chunk_keys else value)
+            for key, value in self._chunk.items()
         }
         self._step += 1
         if self._step >= self._horizon:

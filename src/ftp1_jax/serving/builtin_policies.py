@@ -6,6 +6,9 @@ cut to ``action_dim``) and output an ``(action_horizon, action_dim)`` float32 ``
 - ``EchoPolicy``: every action equals the current state ("hold still"), deterministic; with
   ``echo_inputs=True`` it also returns the observation itself under ``"observation"``.
 - ``RandomPolicy``: the current state plus Gaussian noise of std ``scale`` from its own seeded generator.
+
+Their metadata carries ``"needs_images": False`` (they never read images), which clients such as the
+simulator example use to skip rendering.
 """
 
 from __future__ import annotations
@@ -66,7 +69,12 @@ class EchoPolicy:
     @property
     def metadata(self) -> dict:
         """Names the policy and its chunk shape."""
-        return {"policy": "echo", "action_horizon": self._horizon, "action_dim": self._dim}
+        return {
+            "policy": "echo",
+            "action_horizon": self._horizon,
+            "action_dim": self._dim,
+            "needs_images": False,
+        }
 
     @property
     def input_spec(self) -> PolicyInputSpec:
@@ -105,7 +113,13 @@ class RandomPolicy:
     @property
     def metadata(self) -> dict:
         """Names the policy, its chunk shape and noise scale."""
-        return {"policy": "random", "action_horizon": self._horizon, "action_dim": self._dim, "scale": self._scale}
+        return {
+            "policy": "random",
+            "action_horizon": self._horizon,
+            "action_dim": self._dim,
+            "scale": self._scale,
+            "needs_images": False,
+        }
 
     @property
     def input_spec(self) -> PolicyInputSpec:

@@ -6,10 +6,10 @@ connect). Error replies, binary (ours) or text (openpi's), raise ``ServerError``
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
-from typing import Any
 
 import websockets
 from websockets.sync.client import ClientConnection
@@ -36,6 +36,9 @@ class WebsocketClientPolicy:
         (openpi-client retries forever; a robot loop usually prefers a bounded wait).
       retry_interval: seconds between connection attempts.
       validate: check observations against the server's input spec (from its metadata) before sending.
+      request_timeout: seconds to wait for each reply (``None``: forever). On a timeout the connection is
+        closed (a late reply would otherwise be taken as the answer to the next request) and ``TimeoutError``
+        is raised.
 
     One request is in flight at a time per client (calls from several threads are serialised); open one
     client per thread for concurrency.
@@ -50,6 +53,7 @@ class WebsocketClientPolicy:
         connect_timeout: float = 30.0,
         retry_interval: float = 0.5,
         validate: bool = False,
+        request_timeout: float | None = None,
     ):
         if host.startswith(("ws://", "wss://")):
             self._uri = host
@@ -57,18 +61,37 @@ class WebsocketClientPolicy:
             self._uri = f"ws://{host}" + (f":{port}" if port is not None else "")
         self._api_key = api_key
         self._lock = threading.Lock()
+        self._stack = contextlib.ExitStack()
         self._ws, self._metadata = self._connect(connect_timeout, retry_interval)
         spec = self._metadata.get(INPUT_SPEC_METADATA_KEY) if isinstance(self._metadata, dict) else None
-        self._input_spec = PolicyInputSpec.from_dict(spec) if spec is not None else None
+        self._input_spec: PolicyInputSpec | None = None
+        if spec is not None:
+            try:
+                self._input_spec = PolicyInputSpec.from_dict(spec)
+            except (
+                ValueError,
+                KeyError,
+                TypeError,
+                AttributeError,
+            ) as exc:  # e.g. a non-ftp1 server's own key
+                logger.warning("ignoring unreadable input_spec in the server metadata: %s", exc)
         self._validate = validate
+        self._request_timeout = request_timeout
 
     def _connect(self, timeout: float, retry_interval: float) -> tuple[ClientConnection, dict]:
         headers = {"Authorization": f"Api-Key {self._api_key}"} if self._api_key else None
         deadline = time.monotonic() + timeout
         while True:
             try:
-                ws = connect(
-                    self._uri, compression=None, max_size=None, additional_headers=headers, open_timeout=timeout
+                # Entered as a context manager (left in ``close``): websockets >= 17.1 deprecates bare connect().
+                ws = self._stack.enter_context(
+                    connect(
+                        self._uri,
+                        compression=None,
+                        max_size=None,
+                        additional_headers=headers,
+                        open_timeout=timeout,
+                    )
                 )
                 break
             except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
@@ -81,8 +104,10 @@ class WebsocketClientPolicy:
                 time.sleep(retry_interval)
         first = ws.recv()
         if isinstance(first, str):
-            ws.close()
-            raise ServerError("TextFrame", f"expected a binary metadata frame on connect, found text: {first!r:.500}")
+            self._stack.close()
+            raise ServerError(
+                "TextFrame", f"expected a binary metadata frame on connect, found text: {first!r:.500}"
+            )
         metadata = msgpack_numpy.unpackb(first)
         return ws, metadata
 
@@ -107,7 +132,14 @@ class WebsocketClientPolicy:
         frame = msgpack_numpy.packb(obs)
         with self._lock:
             self._ws.send(frame)
-            reply = self._ws.recv()
+            try:
+                reply = self._ws.recv(timeout=self._request_timeout)
+            except TimeoutError:
+                self._stack.close()
+                raise TimeoutError(
+                    f"WebsocketClientPolicy: no reply from {self._uri} within {self._request_timeout} s; "
+                    "connection closed"
+                ) from None
         if isinstance(reply, str):
             raise ServerError("TextFrame", reply)
         decoded = msgpack_numpy.unpackb(reply)
@@ -117,7 +149,7 @@ class WebsocketClientPolicy:
 
     def close(self) -> None:
         """Close the connection."""
-        self._ws.close()
+        self._stack.close()
 
     def __enter__(self) -> WebsocketClientPolicy:
         return self

@@ -103,5 +103,8 @@ def unpackb(data: bytes) -> Any:
         return msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=False)
     except CodecError:
         raise
-    except Exception as exc:  # msgpack raises several unrelated types (ExtraData, FormatError, ValueError, ...)
-        raise CodecError(f"decode: not a valid msgpack frame ({type(exc).__name__}: {exc})") from exc
+    except (
+        Exception
+    ) as exc:  # msgpack raises several unrelated types (ExtraData, FormatError, ValueError, ...)
+        detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise CodecError(f"decode: not a valid msgpack frame ({detail})") from exc

@@ -30,6 +30,7 @@ class ErrorType(enum.StrEnum):
     DECODE = "DecodeError"  # the frame is text, not msgpack, or holds a malformed/refused array
     VALIDATION = "ValidationError"  # the observation does not match the policy input spec
     INFERENCE = "InferenceError"  # policy.infer raised, or returned something that cannot be sent back
+    INTERNAL = "InternalError"  # the server itself failed on this request (a bug; please report it)
 
 
 def error_reply(
@@ -42,7 +43,9 @@ def error_reply(
 def is_error_reply(reply: Any) -> bool:
     """Whether a decoded reply is an error reply (a dict whose ``"error"`` is a dict with a ``"type"``)."""
     return (
-        isinstance(reply, Mapping) and isinstance(reply.get(ERROR_KEY), Mapping) and "type" in reply[ERROR_KEY]
+        isinstance(reply, Mapping)
+        and isinstance(reply.get(ERROR_KEY), Mapping)
+        and "type" in reply[ERROR_KEY]
     )
 
 
@@ -68,6 +71,4 @@ class ServerError(RuntimeError):
     def from_reply(cls, reply: Mapping[str, Any]) -> ServerError:
         """Build from a decoded error reply."""
         err = reply[ERROR_KEY]
-        return cls(
-            str(err.get("type")), str(err.get("message", "")), err.get("key"), err.get("traceback")
-        )
+        return cls(str(err.get("type")), str(err.get("message", "")), err.get("key"), err.get("traceback"))

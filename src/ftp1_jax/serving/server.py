@@ -77,7 +77,9 @@ class WebsocketPolicyServer:
         try:
             self._metadata_frame = msgpack_numpy.packb(meta)
         except msgpack_numpy.CodecError as exc:
-            raise ValueError(f"WebsocketPolicyServer: policy metadata is not msgpack-serialisable: {exc}") from exc
+            raise ValueError(
+                f"WebsocketPolicyServer: policy metadata is not msgpack-serialisable: {exc}"
+            ) from exc
         self._send_tracebacks = send_tracebacks
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._stopping = False
@@ -95,7 +97,9 @@ class WebsocketPolicyServer:
         ``on_ready(host, port)`` is called once the socket is bound.
         """
         self._stopping = False
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-infer")
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="policy-infer"
+        )
         try:
             async with serve(
                 self._handle_connection,
@@ -154,7 +158,15 @@ class WebsocketPolicyServer:
             while True:
                 message = await ws.recv()
                 start = time.perf_counter()
-                reply = await self._answer(message)
+                try:
+                    reply = await self._answer(message)
+                except Exception as exc:  # a server bug must not take the connection down
+                    logger.exception("failed to answer a request")
+                    reply = error_reply(
+                        ErrorType.INTERNAL,
+                        f"the server failed on this request: {type(exc).__name__}: {exc}",
+                        traceback=traceback.format_exc() if self._send_tracebacks else None,
+                    )
                 if reply is None:  # shutting down
                     return
                 if prev_total_ms is not None:
@@ -178,7 +190,9 @@ class WebsocketPolicyServer:
         except msgpack_numpy.CodecError as exc:
             return error_reply(ErrorType.DECODE, f"{exc} (frame of {len(message)} bytes)")
         if not isinstance(obs, dict):
-            return error_reply(ErrorType.VALIDATION, f"expected an observation dict, found {type(obs).__name__}")
+            return error_reply(
+                ErrorType.VALIDATION, f"expected an observation dict, found {type(obs).__name__}"
+            )
         if self._spec is not None:
             try:
                 validate_observation(obs, self._spec)
@@ -188,7 +202,9 @@ class WebsocketPolicyServer:
         assert self._executor is not None
         submitted = time.perf_counter()
         try:
-            future = asyncio.get_running_loop().run_in_executor(self._executor, self._timed_infer, obs, submitted)
+            future = asyncio.get_running_loop().run_in_executor(
+                self._executor, self._timed_infer, obs, submitted
+            )
         except RuntimeError:  # the executor is shut down: we are stopping
             if self._stopping:
                 return None

@@ -22,14 +22,6 @@ from ftp1_jax.conversion import t3
 from ftp1_jax.conversion.torch_pickle import load_state_dict
 
 
-def load_params(module: nnx.Module, params: dict) -> nnx.Module:
-    """Load a pure dict into ``module`` in place (must match exactly); returns ``module``."""
-    state = nnx.state(module, nnx.Param)
-    nnx.replace_by_pure_dict(state, params)
-    nnx.update(module, state)
-    return module
-
-
 def _fixture_heads(fixture: pathlib.Path) -> tuple[int | None, int | None]:
     meta_path = fixture / "fixture_meta.json"
     if meta_path.exists():
@@ -39,8 +31,12 @@ def _fixture_heads(fixture: pathlib.Path) -> tuple[int | None, int | None]:
     return t3.t3_heads_from_config(fixture / "checkpoint")
 
 
-def build_from_fixture(fixture: pathlib.Path, sensor: str | None = None):
-    """Return (encoder, trunk, sensor) built from the fixture's geometry and loaded with its weights."""
+def build_from_fixture(
+    fixture: pathlib.Path, sensor: str | None = None, img_size: tuple[int, int] | None = None
+):
+    """Return (encoder, trunk, sensor) built from the fixture's geometry and loaded with its weights.
+
+    ``img_size`` (H, W) other than the checkpoint's grid interpolates ``pos_embed`` as T3's loader does."""
     ckpt = fixture / "checkpoint"
     enc_heads, trunk_heads = _fixture_heads(fixture)
     files = sorted((ckpt / "encoders").glob("*.pth"))
@@ -52,13 +48,16 @@ def build_from_fixture(fixture: pathlib.Path, sensor: str | None = None):
         sensor = files[0].stem
     enc_file = ckpt / "encoders" / f"{sensor}.pth"
     enc_sd = load_state_dict(enc_file)
-    geo_e = t3.t3_encoder_geometry(enc_sd, num_heads=enc_heads, where=str(enc_file))
-    encoder = load_params(
-        geo_e.build(rngs=nnx.Rngs(0)), t3.convert_t3_encoder(enc_sd, num_heads=enc_heads, where=str(enc_file))
+    geo_e = t3.t3_encoder_geometry(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file))
+    encoder = t3.module_from_params(
+        lambda: geo_e.build(rngs=nnx.Rngs(0)),
+        t3.convert_t3_encoder(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file)),
     )
     trunk_sd = load_state_dict(ckpt / "trunk.pth")
     geo_t = t3.t3_trunk_geometry(trunk_sd, num_heads=trunk_heads, where=str(ckpt / "trunk.pth"))
-    trunk = load_params(geo_t.build(rngs=nnx.Rngs(0)), t3.convert_t3_trunk(trunk_sd, num_heads=trunk_heads))
+    trunk = t3.module_from_params(
+        lambda: geo_t.build(rngs=nnx.Rngs(0)), t3.convert_t3_trunk(trunk_sd, num_heads=trunk_heads)
+    )
     return encoder, trunk, sensor
 
 
@@ -81,12 +80,16 @@ def _forward(encoder: nnx.Module, trunk: nnx.Module, images: jax.Array) -> dict[
 def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
     """Compute every ``outputs.npz`` array of a T3 fixture from its inputs; write them to ``out``."""
     fixture = pathlib.Path(fixture)
-    encoder, trunk, _ = build_from_fixture(fixture)
     with np.load(fixture / "inputs.npz") as inputs:
         if "pixel_values" not in inputs:
             raise KeyError(f"{fixture / 'inputs.npz'}: no 'pixel_values' (B, 3, H, W); has {sorted(inputs)}")
         pixels = np.asarray(inputs["pixel_values"], np.float32)
-    if pixels.ndim != 4 or pixels.shape[1] != encoder.in_chans:
+    if pixels.ndim != 4:
+        raise ValueError(
+            f"{fixture / 'inputs.npz'}: pixel_values expected (B, C, H, W), found {pixels.shape}"
+        )
+    encoder, trunk, _ = build_from_fixture(fixture, img_size=(pixels.shape[2], pixels.shape[3]))
+    if pixels.shape[1] != encoder.in_chans:
         raise ValueError(
             f"{fixture / 'inputs.npz'}: pixel_values expected (B, {encoder.in_chans}, H, W), found {pixels.shape}"
         )

@@ -1,0 +1,604 @@
+"""T3 (``alanzjl/t3``) checkpoint -> pure-dict params for :class:`T3SensorEncoder` / :class:`T3Trunk`.
+
+A T3 checkpoint directory holds ``encoders/<sensor>.pth`` (``ViTEncoder.state_dict()``) and ``trunk.pth``
+(``TransformerTrunk.state_dict()``), plus ``decoders/`` that we do not convert (reported as skipped).
+Completeness rule (shared with :mod:`ftp1_jax.conversion.ftp1_tactile`): every target leaf is filled
+exactly once, every source key is used or reported as skipped, and a missing key, an unexpected key or
+a shape mismatch raises :class:`ConversionError` naming the file, the key, the expected and the found shape.
+
+The geometry (width, depth, MLP width, patch, channels, token grid) is read from the state-dict shapes;
+the number of heads is not visible in shapes and comes from the caller, a T3 hydra ``network`` yaml next
+to the checkpoint, or timm's width -> heads table (192: 3, 384: 6, 768: 12, 1024: 16).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import re
+from collections.abc import Iterable
+from collections.abc import Mapping
+from collections.abc import Sequence
+from typing import Any
+from typing import Literal
+
+import jax
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.conversion.torch_pickle import load_state_dict
+from ftp1_jax.models.vit import T3SensorEncoder
+from ftp1_jax.models.vit import T3Trunk
+
+Kind = Literal["copy", "linear", "conv", "qkv", "qkv_bias", "attn_out"]
+STANDARD_HEADS = {192: 3, 384: 6, 768: 12, 1024: 16}
+
+
+class ConversionError(ValueError):
+    """A checkpoint does not match the target model (names the file, key and shapes)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """Fill target leaf ``dst`` (a param path) from source key ``src`` with transform ``kind``."""
+
+    src: str
+    dst: tuple[str | int, ...]
+    kind: Kind = "copy"
+
+
+# ---- transforms -------------------------------------------------------------------------------------
+
+
+def _source_shape(kind: Kind, target: tuple[int, ...]) -> tuple[int, ...]:
+    """The torch shape a source tensor must have to become a target leaf of shape ``target``."""
+    if kind == "copy":
+        return target
+    if kind == "linear":  # (in, out) <- (out, in)
+        return (target[1], target[0])
+    if kind == "conv":  # (kh, kw, in, out) <- (out, in, kh, kw)
+        return (target[3], target[2], target[0], target[1])
+    if kind == "qkv":  # (D, 3, N, H) <- (3*N*H, D)
+        return (target[1] * target[2] * target[3], target[0])
+    if kind == "qkv_bias":  # (3, N, H) <- (3*N*H,)
+        return (math.prod(target),)
+    if kind == "attn_out":  # (N, H, D) <- (D, N*H)
+        return (target[2], target[0] * target[1])
+    raise ValueError(f"unknown rule kind {kind!r}")
+
+
+def _transform(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray:
+    if kind == "copy":
+        y = x
+    elif kind == "linear":
+        y = x.T
+    elif kind == "conv":
+        y = x.transpose(2, 3, 1, 0)
+    elif kind in ("qkv", "attn_out"):
+        y = x.T.reshape(target)
+    elif kind == "qkv_bias":
+        y = x.reshape(target)
+    else:
+        raise ValueError(f"unknown rule kind {kind!r}")
+    return np.ascontiguousarray(y, dtype=np.float32)
+
+
+# ---- pure-dict helpers ------------------------------------------------------------------------------
+
+
+def flatten_pure(tree: Mapping, prefix: tuple = ()) -> dict[tuple, Any]:
+    """Nested dict -> {path tuple: leaf}."""
+    out: dict[tuple, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(flatten_pure(v, (*prefix, k)))
+        else:
+            out[(*prefix, k)] = v
+    return out
+
+
+def unflatten_pure(flat: Mapping[tuple, Any]) -> dict:
+    """{path tuple: leaf} -> nested dict."""
+    out: dict = {}
+    for path, leaf in flat.items():
+        node = out
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+        node[path[-1]] = leaf
+    return out
+
+
+def path_str(path: Sequence) -> str:
+    return "/".join(str(p) for p in path)
+
+
+def abstract_params(make: Any) -> dict:
+    """Pure dict of ``jax.ShapeDtypeStruct`` for the params of the module built by ``make()``."""
+    with nnx.use_eager_sharding(False):
+        abs_model = nnx.eval_shape(make)
+    return nnx.to_pure_dict(nnx.state(abs_model, nnx.Param))
+
+
+def module_from_params(make: Any, params: Mapping) -> Any:
+    """Build the module ``make()`` abstractly (no random init, so no eager compile cost) and fill it with
+    ``params`` (a complete pure dict, e.g. a converter's output). Returns the concrete module."""
+    with nnx.use_eager_sharding(False):
+        abs_model = nnx.eval_shape(make)
+    graphdef, state = nnx.split(abs_model)
+    nnx.replace_by_pure_dict(state, jax.tree_util.tree_map(jax.numpy.asarray, dict(params)))
+    leftover = [
+        path_str(p)
+        for p, v in flatten_pure(nnx.to_pure_dict(state)).items()
+        if isinstance(v, jax.ShapeDtypeStruct)
+    ]
+    if leftover:
+        raise ConversionError(f"module_from_params: params leave these leaves unfilled: {leftover}")
+    return nnx.merge(graphdef, state)
+
+
+@dataclasses.dataclass
+class ConversionResult:
+    """Converted params plus the completeness bookkeeping."""
+
+    params: dict
+    used: list[str]
+    skipped: list[str]
+
+
+def convert_by_rules(
+    source: Mapping[str, np.ndarray],
+    rules: Iterable[Rule],
+    target: Mapping,
+    *,
+    where: str,
+    skip: Sequence[str] = (),
+) -> ConversionResult:
+    """Apply ``rules`` to ``source`` to fill every leaf of ``target`` (a pure dict of shapes) once.
+
+    ``skip`` lists regexes of source keys that are allowed to remain unused (reported as skipped).
+    """
+    flat_target = flatten_pure(target)
+    by_str = {path_str(p): p for p in flat_target}
+    filled: dict[tuple, np.ndarray] = {}
+    used: list[str] = []
+    for rule in rules:
+        dst_s = path_str(rule.dst)
+        if dst_s not in by_str:
+            raise ConversionError(
+                f"{where}: rule for {rule.src!r} targets {dst_s}, which the model does not have"
+            )
+        dst = by_str[dst_s]
+        if dst in filled:
+            raise ConversionError(f"{where}: target {dst_s} would be filled twice (again from {rule.src!r})")
+        tshape = tuple(int(s) for s in flat_target[dst].shape)
+        if rule.src not in source:
+            raise ConversionError(
+                f"{where}: missing key {rule.src!r} (needed for {dst_s}, shape {_source_shape(rule.kind, tshape)})"
+            )
+        x = np.asarray(source[rule.src])
+        expected = _source_shape(rule.kind, tshape)
+        if tuple(x.shape) != expected:
+            raise ConversionError(
+                f"{where}: key {rule.src!r}: expected shape {expected}, found {tuple(x.shape)} (for {dst_s})"
+            )
+        if not np.issubdtype(x.dtype, np.floating) and x.dtype.name != "bfloat16":
+            raise ConversionError(f"{where}: key {rule.src!r}: expected a float tensor, found {x.dtype}")
+        filled[dst] = _transform(rule.kind, x.astype(np.float32), tshape)
+        used.append(rule.src)
+    unfilled = [path_str(p) for p in flat_target if p not in filled]
+    if unfilled:
+        raise ConversionError(f"{where}: model params not filled by any source key: {unfilled}")
+    leftover = [k for k in source if k not in set(used)]
+    skip_res = [re.compile(s) for s in skip]
+    unexpected = [k for k in leftover if not any(r.fullmatch(k) for r in skip_res)]
+    if unexpected:
+        raise ConversionError(
+            f"{where}: unexpected keys (not mapped to any model param, not in the skip list): {unexpected}"
+        )
+    return ConversionResult(unflatten_pure(filled), used, leftover)
+
+
+# ---- rules for timm ViT blocks ------------------------------------------------------------------------
+
+
+def vit_block_rules(src_prefix: str, dst_prefix: tuple, index: int) -> list[Rule]:
+    """Rules for one timm ``Block`` at ``{src_prefix}blocks.{index}.`` -> ``(*dst_prefix, 'blocks', index)``."""
+    s = f"{src_prefix}blocks.{index}."
+    d = (*dst_prefix, "blocks", index)
+    return [
+        Rule(s + "norm1.weight", (*d, "norm1", "scale")),
+        Rule(s + "norm1.bias", (*d, "norm1", "bias")),
+        Rule(s + "attn.qkv.weight", (*d, "attn", "qkv", "kernel"), "qkv"),
+        Rule(s + "attn.qkv.bias", (*d, "attn", "qkv", "bias"), "qkv_bias"),
+        Rule(s + "attn.proj.weight", (*d, "attn", "proj", "kernel"), "attn_out"),
+        Rule(s + "attn.proj.bias", (*d, "attn", "proj", "bias")),
+        Rule(s + "norm2.weight", (*d, "norm2", "scale")),
+        Rule(s + "norm2.bias", (*d, "norm2", "bias")),
+        Rule(s + "mlp.fc1.weight", (*d, "mlp", "fc1", "kernel"), "linear"),
+        Rule(s + "mlp.fc1.bias", (*d, "mlp", "fc1", "bias")),
+        Rule(s + "mlp.fc2.weight", (*d, "mlp", "fc2", "kernel"), "linear"),
+        Rule(s + "mlp.fc2.bias", (*d, "mlp", "fc2", "bias")),
+    ]
+
+
+def t3_encoder_rules(src_prefix: str, dst_prefix: tuple, depth: int) -> list[Rule]:
+    """Rules for a T3 ``ViTEncoder`` state dict (keys under ``src_prefix``)."""
+    rules = [
+        Rule(src_prefix + "cls_token", (*dst_prefix, "cls_token")),
+        Rule(src_prefix + "pos_embed", (*dst_prefix, "pos_embed")),
+        Rule(src_prefix + "patch_embed.proj.weight", (*dst_prefix, "patch_embed", "kernel"), "conv"),
+        Rule(src_prefix + "patch_embed.proj.bias", (*dst_prefix, "patch_embed", "bias")),
+    ]
+    for i in range(depth):
+        rules += vit_block_rules(src_prefix, dst_prefix, i)
+    return rules
+
+
+def t3_trunk_rules(src_prefix: str, dst_prefix: tuple, depth: int) -> list[Rule]:
+    """Rules for a T3 ``TransformerTrunk`` state dict (blocks + final norm)."""
+    rules = [r for i in range(depth) for r in vit_block_rules(src_prefix, dst_prefix, i)]
+    return [
+        *rules,
+        Rule(src_prefix + "norm.weight", (*dst_prefix, "norm", "scale")),
+        Rule(src_prefix + "norm.bias", (*dst_prefix, "norm", "bias")),
+    ]
+
+
+# ---- geometry ------------------------------------------------------------------------------------------
+
+
+def _need(sd: Mapping[str, np.ndarray], key: str, ndim: int, where: str) -> tuple[int, ...]:
+    if key not in sd:
+        raise ConversionError(f"{where}: missing key {key!r}")
+    shape = tuple(int(s) for s in np.shape(sd[key]))
+    if len(shape) != ndim:
+        raise ConversionError(f"{where}: key {key!r}: expected a {ndim}-D tensor, found shape {shape}")
+    return shape
+
+
+def block_depth(sd: Mapping[str, Any], prefix: str = "") -> int:
+    """Number of ``{prefix}blocks.<i>.`` blocks (max index + 1; gaps then fail as missing keys)."""
+    pat = re.compile(re.escape(prefix) + r"blocks\.(\d+)\.")
+    idx = [int(m.group(1)) for k in sd if (m := pat.match(k))]
+    return max(idx) + 1 if idx else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class T3EncoderGeometry:
+    """Geometry of a T3 ``ViTEncoder`` as read from its state dict."""
+
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    patch_size: int
+    in_chans: int
+    img_size: tuple[int, int]
+
+    def build(self, *, dtype=jax.numpy.float32, rngs: nnx.Rngs) -> T3SensorEncoder:
+        return T3SensorEncoder(
+            img_size=self.img_size,
+            width=self.width,
+            depth=self.depth,
+            num_heads=self.num_heads,
+            mlp_dim=self.mlp_dim,
+            patch_size=self.patch_size,
+            in_chans=self.in_chans,
+            dtype=dtype,
+            rngs=rngs,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class T3TrunkGeometry:
+    """Geometry of a T3 ``TransformerTrunk`` as read from its state dict."""
+
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+
+    def build(self, *, dtype=jax.numpy.float32, rngs: nnx.Rngs) -> T3Trunk:
+        return T3Trunk(
+            width=self.width,
+            depth=self.depth,
+            num_heads=self.num_heads,
+            mlp_dim=self.mlp_dim,
+            dtype=dtype,
+            rngs=rngs,
+        )
+
+
+def _heads(width: int, num_heads: int | None, where: str) -> int:
+    if num_heads is None:
+        if width not in STANDARD_HEADS:
+            raise ConversionError(
+                f"{where}: width {width} has no standard head count ({STANDARD_HEADS}); pass num_heads"
+            )
+        num_heads = STANDARD_HEADS[width]
+    if width % num_heads:
+        raise ConversionError(f"{where}: width {width} is not divisible by num_heads {num_heads}")
+    return int(num_heads)
+
+
+def t3_encoder_geometry(
+    sd: Mapping[str, np.ndarray],
+    *,
+    num_heads: int | None = None,
+    img_size: tuple[int, int] | None = None,
+    prefix: str = "",
+    where: str = "encoder",
+) -> T3EncoderGeometry:
+    """Read the encoder geometry from state-dict shapes (square token grid unless ``img_size`` given)."""
+    width = _need(sd, prefix + "cls_token", 3, where)[-1]
+    e, c, p, p2 = _need(sd, prefix + "patch_embed.proj.weight", 4, where)
+    if p != p2 or e != width:
+        raise ConversionError(
+            f"{where}: key {prefix}patch_embed.proj.weight: expected ({width}, C, p, p), found {(e, c, p, p2)}"
+        )
+    depth = block_depth(sd, prefix)
+    if depth == 0:
+        raise ConversionError(f"{where}: no '{prefix}blocks.<i>.' keys")
+    mlp = _need(sd, f"{prefix}blocks.0.mlp.fc1.weight", 2, where)[0]
+    n_tok = _need(sd, prefix + "pos_embed", 3, where)[1]
+    if img_size is None:
+        g = math.isqrt(n_tok - 1)
+        if g * g != n_tok - 1:
+            raise ConversionError(
+                f"{where}: key {prefix}pos_embed has {n_tok - 1} patch rows, not a square grid; pass img_size"
+            )
+        img_size = (g * p, g * p)
+    return T3EncoderGeometry(width, depth, _heads(width, num_heads, where), mlp, p, c, tuple(img_size))
+
+
+def t3_trunk_geometry(
+    sd: Mapping[str, np.ndarray], *, num_heads: int | None = None, prefix: str = "", where: str = "trunk"
+) -> T3TrunkGeometry:
+    """Read the trunk geometry from state-dict shapes."""
+    width = _need(sd, prefix + "norm.weight", 1, where)[0]
+    depth = block_depth(sd, prefix)
+    if depth == 0:
+        raise ConversionError(f"{where}: no '{prefix}blocks.<i>.' keys")
+    mlp = _need(sd, f"{prefix}blocks.0.mlp.fc1.weight", 2, where)[0]
+    return T3TrunkGeometry(width, depth, _heads(width, num_heads, where), mlp)
+
+
+# ---- public conversion ---------------------------------------------------------------------------------
+
+
+def _cubic_weights(t: np.ndarray, a: float = -0.75) -> np.ndarray:
+    """(n,) fractional offsets -> (n, 4) cubic-convolution weights for taps at -1, 0, 1, 2 (torch's A=-0.75)."""
+
+    def near(x):  # |x| <= 1
+        return ((a + 2) * x - (a + 3)) * x * x + 1
+
+    def far(x):  # 1 < |x| < 2
+        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
+
+    return np.stack([far(t + 1), near(t), near(1 - t), far(2 - t)], axis=-1)
+
+
+def bicubic_resize_torch(x: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+    """x (H, W, D) -> (h, w, D) like ``torch.nn.functional.interpolate(mode='bicubic', align_corners=False)``
+    (source coordinate (i + 0.5) * in/out - 0.5, A = -0.75, border taps clamped), computed in float64."""
+    out = np.asarray(x, np.float64)
+    for axis, n_out in enumerate(out_hw):
+        n_in = out.shape[axis]
+        src = (np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5
+        base = np.floor(src).astype(np.int64)
+        w = _cubic_weights(src - base)
+        idx = np.clip(base[:, None] + np.arange(-1, 3)[None], 0, n_in - 1)
+        taken = np.take(out, idx, axis=axis)  # axis -> (n_out, 4)
+        shape = [1] * taken.ndim
+        shape[axis], shape[axis + 1] = n_out, 4
+        out = (taken * w.reshape(shape)).sum(axis=axis + 1)
+    return out
+
+
+def interpolate_pos_embed(pos_embed: np.ndarray, new_grid: tuple[int, int], num_extra: int = 1) -> np.ndarray:
+    """T3/DeiT ``pos_embed`` (1, extra + g*g, D) -> (1, extra + h*w, D): the square patch grid is resized
+    bicubically (torch semantics), the CLS row is kept. As ``ViTEncoder.load`` does for other image sizes."""
+    pe = np.asarray(pos_embed, np.float32)
+    n = pe.shape[1] - num_extra
+    g = math.isqrt(n)
+    if pe.ndim != 3 or g * g != n:
+        raise ConversionError(f"pos_embed: expected (1, {num_extra} + g*g, D), found {pe.shape}")
+    if (g, g) == tuple(new_grid):
+        return pe
+    grid = bicubic_resize_torch(pe[0, num_extra:].reshape(g, g, -1), tuple(new_grid))
+    return np.concatenate([pe[:, :num_extra], grid.reshape(1, -1, pe.shape[-1]).astype(np.float32)], axis=1)
+
+
+def convert_t3_encoder(
+    state_dict: Mapping[str, np.ndarray],
+    *,
+    num_heads: int | None = None,
+    img_size: tuple[int, int] | None = None,
+    where: str = "T3 encoder",
+) -> dict:
+    """T3 ``ViTEncoder`` state dict -> pure dict for :class:`T3SensorEncoder` (see models/vit.py).
+
+    ``img_size`` (H, W) other than the checkpoint's grid resizes ``pos_embed`` bicubically like T3's
+    ``ViTEncoder.load`` (:func:`interpolate_pos_embed`); by default the checkpoint's square grid is kept."""
+    return _convert_t3_encoder(state_dict, num_heads=num_heads, img_size=img_size, where=where)[0].params
+
+
+def convert_t3_trunk(
+    state_dict: Mapping[str, np.ndarray], *, num_heads: int | None = None, where: str = "T3 trunk"
+) -> dict:
+    """T3 ``TransformerTrunk`` state dict -> pure dict for :class:`T3Trunk` (blocks/<i>/..., norm/...)."""
+    return _convert_t3_trunk(state_dict, num_heads=num_heads, where=where)[0].params
+
+
+def _convert_t3_encoder(sd, *, num_heads, img_size, where) -> tuple[ConversionResult, T3EncoderGeometry]:
+    geo = t3_encoder_geometry(sd, num_heads=num_heads, img_size=img_size, where=where)
+    grid = (geo.img_size[0] // geo.patch_size, geo.img_size[1] // geo.patch_size)
+    if img_size is not None and np.shape(sd["pos_embed"])[1] != 1 + grid[0] * grid[1]:
+        sd = dict(sd, pos_embed=interpolate_pos_embed(sd["pos_embed"], grid))
+    target = abstract_params(lambda: geo.build(rngs=nnx.Rngs(0)))
+    return convert_by_rules(sd, t3_encoder_rules("", (), geo.depth), target, where=where), geo
+
+
+def _convert_t3_trunk(sd, *, num_heads, where) -> tuple[ConversionResult, T3TrunkGeometry]:
+    geo = t3_trunk_geometry(sd, num_heads=num_heads, where=where)
+    target = abstract_params(lambda: geo.build(rngs=nnx.Rngs(0)))
+    return convert_by_rules(sd, t3_trunk_rules("", (), geo.depth), target, where=where), geo
+
+
+def _resolve_placeholder(value: Any, network: Mapping[str, Any]) -> Any:
+    if isinstance(value, str) and (m := re.fullmatch(r"\$\{network\.(\w+)\}", value.strip())):
+        return network.get(m.group(1))
+    return value
+
+
+def t3_heads_from_config(src_dir: pathlib.Path) -> tuple[int | None, int | None]:
+    """(encoder heads, trunk heads) from a T3 hydra ``network`` yaml in ``src_dir`` or its parent."""
+    try:
+        import yaml
+    except ImportError:
+        return None, None
+    for d in (src_dir, src_dir.parent):
+        for path in sorted(d.glob("*.yaml")):
+            try:
+                cfg = yaml.safe_load(path.read_text())
+            except yaml.YAMLError:
+                continue
+            net = cfg.get("network") if isinstance(cfg, dict) else None
+            if not isinstance(net, dict):
+                continue
+            enc = [
+                _resolve_placeholder(e.get("num_heads"), net)
+                for e in (net.get("encoders") or {}).values()
+                if isinstance(e, dict)
+            ]
+            trunk = _resolve_placeholder((net.get("shared_trunk") or {}).get("num_heads"), net)
+            enc_heads = enc[0] if enc else net.get("encoder_heads")
+            return (int(enc_heads) if enc_heads else None, int(trunk) if trunk else None)
+    return None, None
+
+
+def convert_t3_checkpoint(
+    src_dir: str | pathlib.Path,
+    *,
+    num_heads: int | None = None,
+    trunk_num_heads: int | None = None,
+) -> tuple[dict[str, dict], dict, dict]:
+    """T3 checkpoint dir -> (encoders {sensor: pure dict}, trunk pure dict, report).
+
+    Heads: arguments, else a hydra ``network`` yaml beside the checkpoint, else the width table.
+    The report lists, per file, the geometry, the keys used and skipped; ``decoders/`` are skipped.
+    """
+    src_dir = pathlib.Path(src_dir)
+    enc_files = sorted((src_dir / "encoders").glob("*.pth"))
+    trunk_file = src_dir / "trunk.pth"
+    if not enc_files and not trunk_file.exists():
+        raise FileNotFoundError(f"{src_dir}: no encoders/<sensor>.pth and no trunk.pth (not a T3 checkpoint)")
+    cfg_enc, cfg_trunk = t3_heads_from_config(src_dir)
+    num_heads = num_heads if num_heads is not None else cfg_enc
+    trunk_num_heads = trunk_num_heads if trunk_num_heads is not None else (cfg_trunk or num_heads)
+    report: dict[str, Any] = {"source": str(src_dir), "files": {}, "skipped_files": []}
+    encoders: dict[str, dict] = {}
+    for f in enc_files:
+        res, geo = _convert_t3_encoder(load_state_dict(f), num_heads=num_heads, img_size=None, where=str(f))
+        encoders[f.stem] = res.params
+        report["files"][str(f.relative_to(src_dir))] = {
+            "geometry": dataclasses.asdict(geo),
+            "used": res.used,
+            "skipped": res.skipped,
+        }
+    trunk: dict = {}
+    if trunk_file.exists():
+        res, geo = _convert_t3_trunk(
+            load_state_dict(trunk_file), num_heads=trunk_num_heads, where=str(trunk_file)
+        )
+        trunk = res.params
+        report["files"]["trunk.pth"] = {
+            "geometry": dataclasses.asdict(geo),
+            "used": res.used,
+            "skipped": res.skipped,
+        }
+    report["skipped_files"] = sorted(
+        str(p.relative_to(src_dir)) for p in (src_dir / "decoders").glob("*.pth")
+    )
+    return encoders, trunk, report
+
+
+def save_t3_orbax(
+    dst: str | pathlib.Path, encoders: Mapping[str, dict], trunk: dict, report: dict
+) -> pathlib.Path:
+    """Write ``{"encoders": {sensor: ...}, "trunk": ...}`` (pure dict, no ``value`` level, str keys) with
+    the project's params layout (``dst/params`` holding ``{"params": tree}``, see ``shared/params_io.py``)
+    and the report (with each file's geometry) as ``dst/t3_conversion.json``."""
+    from ftp1_jax.shared.params_io import save_params
+
+    dst = pathlib.Path(dst).absolute()
+    if (dst / "params").exists():
+        raise FileExistsError(f"{dst / 'params'} already exists; choose an empty destination")
+    dst.mkdir(parents=True, exist_ok=True)
+    tree = jax.tree_util.tree_map(np.asarray, _str_keys({"encoders": dict(encoders), "trunk": trunk}))
+    save_params(dst / "params", tree)
+    (dst / "t3_conversion.json").write_text(json.dumps(report, indent=1))
+    return dst / "params"
+
+
+def _str_keys(tree: Any) -> Any:
+    if isinstance(tree, Mapping):
+        return {str(k): _str_keys(v) for k, v in tree.items()}
+    return tree
+
+
+def main_convert(src: pathlib.Path, dst: pathlib.Path) -> dict:
+    """``scripts/convert_weights.py t3 SRC DST``: convert a T3 checkpoint dir and write it with Orbax."""
+    encoders, trunk, report = convert_t3_checkpoint(pathlib.Path(src))
+    save_t3_orbax(dst, encoders, trunk, report)
+    return report
+
+
+# FTP-1 sensor name -> T3 encoder file stem (FTP-1's T3_PRETRAINED_SENSOR_NAME_MAP; T3 names map to themselves)
+FTP1_SENSOR_TO_T3 = {
+    "GelSightMini": "mini",
+    "GelSightWedge": "wedge",
+    "GelSightSvelte": "svelte",
+    "GelSightFinray": "finray",
+    "DIGIT": "digit",
+    "DenseTact2": "densetact",
+}
+
+
+def load_params(path: str | pathlib.Path, *, image_shape: tuple[int, int, int] = (224, 224, 3)) -> dict:
+    """T3 weights keyed like the FTP-1 model, for ``init.t3_checkpoint`` (``training/weights.py``).
+
+    ``path`` is a raw T3 checkpoint dir (``encoders/*.pth``, ``trunk.pth``) or the output of
+    :func:`main_convert`. Returns ``{"tactile": {"shared_image_trunk": {blocks, norm}, "encoders":
+    {"<sensor>_image_224_224_3": ...}}}``: the trunk without ``image_proj`` (T3 has none), and each T3
+    encoder under the tokenizer key of every FTP-1 sensor name that maps to it (and its own T3 name), at
+    ``image_shape`` (FTP-1's loader always delivers 224x224x3); keys the model lacks are the caller's to skip.
+    """
+    path = pathlib.Path(path)
+    if (path / "params").exists() and (path / "t3_conversion.json").exists():
+        from ftp1_jax.shared.params_io import load_params as _load
+
+        tree = _load(path / "params")
+        encoders, trunk = tree.get("encoders", {}), tree.get("trunk", {})
+    else:
+        encoders, trunk, _ = convert_t3_checkpoint(path)
+    h, w, c = image_shape
+    out_enc: dict[str, dict] = {}
+    for stem, params in encoders.items():
+        grid = np.shape(params["pos_embed"])[1] - 1
+        if grid != (h // 16) * (w // 16) or np.shape(params["patch_embed"]["kernel"])[2] != c:
+            raise ConversionError(
+                f"{path}: encoder {stem}: pos_embed {np.shape(params['pos_embed'])} / patch kernel "
+                f"{np.shape(params['patch_embed']['kernel'])} do not fit image shape {image_shape}"
+            )
+        names = [stem, *(ftp1 for ftp1, t3_name in FTP1_SENSOR_TO_T3.items() if t3_name == stem)]
+        for name in names:
+            out_enc[f"{name}_image_{h}_{w}_{c}"] = params
+    tactile: dict[str, Any] = {}
+    if trunk:
+        tactile["shared_image_trunk"] = trunk
+    if out_enc:
+        tactile["encoders"] = out_enc
+    return {"tactile": tactile}

@@ -1,0 +1,172 @@
+"""FTP-1 on a toy config: attention layout properties, absent sensors, caches, variants, parameter counts."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ftp1_jax.models import attention
+from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import randomize_constant_params
+from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.observation import TactileGroup
+from ftp1_jax.tools.param_count import count_params
+
+
+def make_obs(cfg, b=2, seed=0, tactile_scale=1.0, present=None):
+    rng = np.random.default_rng(seed)
+    s = cfg.image_size
+    images = {k: jnp.asarray(rng.uniform(-1, 1, (b, s, s, 3)), jnp.float32) for k in cfg.image_keys}
+    masks = {k: jnp.ones((b,), bool) for k in cfg.image_keys}
+    tok = jnp.asarray(rng.integers(3, cfg.vocab_size, (b, cfg.token_len)), jnp.int32)
+    areas = {"GelSightMini": [0, 1], "TinyTaxel": [2, 3], "WristFT6": [15], "Contact": [4 + 24]}
+    groups = {}
+    for sensor in cfg.tactile_sensors:
+        n = len(areas[sensor.sensor])
+        if sensor.type == "binary":
+            values = rng.integers(0, 2, (b, n, 1)).astype(np.float32)
+        else:
+            values = tactile_scale * rng.standard_normal((b, n, *sensor.shape)).astype(np.float32)
+        p = np.ones(b, bool) if present is None else np.asarray(present.get(sensor.sensor, [True] * b))
+        groups[sensor.sensor] = TactileGroup(
+            sensor.key, jnp.asarray(values), jnp.asarray(np.tile(areas[sensor.sensor], (b, 1)), jnp.int32), jnp.asarray(p)
+        )
+    return Observation(
+        images=images,
+        image_masks=masks,
+        state=jnp.asarray(rng.standard_normal((b, 1, cfg.action_dim)), jnp.float32),
+        tokenized_prompt=tok,
+        tokenized_prompt_mask=jnp.ones(tok.shape, bool),
+        tactile=groups,
+    )
+
+
+@pytest.fixture(scope="module")
+def ftp1():
+    cfg = get_model_config("ftp1_debug")
+    return randomize_constant_params(cfg.create(nnx.Rngs(0))), cfg
+
+
+def _all_outputs(model, obs, x_t, t):
+    prefix = model.embed_prefix(obs)
+    tactile = model.embed_tactile(obs)
+    suffix, cond = model.embed_suffix(obs, x_t, t)
+    full = attention.concat_layouts([prefix, tactile, suffix])
+    mask = attention.make_attention_mask(full.blocks, full.blocks, full.valid, full.valid, model.block_table())
+    outs, _ = model.llm(
+        [prefix.tokens, tactile.tokens, suffix.tokens], attention.positions_from_valid(full.valid), mask, [None, None, cond]
+    )
+    return outs, prefix.valid, tactile.valid
+
+
+def test_layout_properties(ftp1):
+    """Perturb suffix -> tactile and prefix unchanged; perturb tactile -> prefix unchanged, suffix changed."""
+    model, cfg = ftp1
+    f = jax.jit(lambda o, x, t: _all_outputs(model, o, x, t))
+    obs = make_obs(cfg)
+    x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.full((2,), 0.4)
+    (p0, t0, s0), pv, tv = f(obs, x, t)
+    (p1, t1, s1), _, _ = f(obs, x + 1.0, t)
+    pv, tv = np.asarray(pv), np.asarray(tv)
+    assert tv.sum() == 2 * 6  # 6 areas per example
+    np.testing.assert_array_equal(np.asarray(p1)[pv], np.asarray(p0)[pv])
+    np.testing.assert_array_equal(np.asarray(t1)[tv], np.asarray(t0)[tv])
+    assert float(jnp.abs(s1 - s0).max()) > 1e-4
+    obs2 = make_obs(cfg, tactile_scale=3.0)
+    (p2, t2, s2), _, _ = f(obs2, x, t)
+    np.testing.assert_array_equal(np.asarray(p2)[pv], np.asarray(p0)[pv])
+    assert float(jnp.abs(t2 - t0)[tv].max()) > 1e-4
+    assert float(jnp.abs(s2 - s0).max()) > 1e-4
+
+
+def test_cached_equals_joint_and_sampler(ftp1):
+    model, cfg = ftp1
+    obs = make_obs(cfg, seed=3)
+    x = jax.random.normal(jax.random.key(1), (2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.array([0.2, 0.9])
+
+    @jax.jit
+    def both(o, x, t):
+        cache, cached = model.fill_cache(o)
+        return model.velocity_full(o, x, t), model.velocity_cached(o, cache, cached, x, t)
+
+    full, cached = both(obs, x, t)
+    np.testing.assert_allclose(cached, full, atol=2e-5)
+
+
+def test_absent_sensor_group_does_not_reach_the_output(ftp1):
+    model, cfg = ftp1
+    obs = make_obs(cfg, present={"TinyTaxel": [False, False]})
+    bad = dataclasses.replace(
+        obs,
+        tactile={
+            **obs.tactile,
+            "TinyTaxel": dataclasses.replace(obs.tactile["TinyTaxel"], values=jnp.full_like(obs.tactile["TinyTaxel"].values, jnp.nan)),
+        },
+    )
+    x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
+    v = jax.jit(model.velocity_full)(bad, x, jnp.full((2,), 0.5))
+    assert np.all(np.isfinite(np.asarray(v)))
+    tokens, valid = jax.jit(lambda o: model.tactile(o.tactile))(bad)
+    assert not np.asarray(valid)[:, 2:4].any()  # the taxel slots are invalid for both examples
+
+
+def test_masked_loss_counts_only_supervised_dims(ftp1):
+    model, cfg = ftp1
+    obs = make_obs(cfg)
+    actions = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
+    mask = jnp.zeros_like(actions).at[..., :9].set(1.0).at[..., 44].set(1.0)
+    rng = jax.random.key(1)
+
+    @jax.jit
+    def both(rng, obs, actions, mask):
+        _, noise_rng, time_rng = jax.random.split(rng, 3)
+        noise = jax.random.normal(noise_rng, actions.shape)
+        time = jax.random.beta(time_rng, 1.5, 1, (2,)) * 0.999 + 0.001
+        sq = model.flow_loss(obs, actions, noise, time)
+        return model.masked_loss(rng, obs, actions, mask), sq
+
+    loss, sq = both(rng, obs, actions, mask)
+    sq = np.asarray(sq)
+    expected = sq[..., list(range(9)) + [44]].sum() / (2 * cfg.action_horizon * 10)
+    assert float(loss) == pytest.approx(float(expected), rel=1e-5)
+    assert float(loss) != pytest.approx(float(sq.mean()), rel=1e-3)  # the unsupervised dims would change it
+
+
+@pytest.mark.parametrize("name", ["tactile_vla_debug", "pi05_ftp1_debug"])
+def test_baseline_variants_run(name):
+    cfg = get_model_config(name)
+    model = randomize_constant_params(cfg.create(nnx.Rngs(0)))
+    obs = make_obs(cfg)
+    x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
+    v = jax.jit(model.velocity_full)(obs, x, jnp.full((2,), 0.5))
+    assert v.shape == x.shape and np.all(np.isfinite(np.asarray(v)))
+    assert ("tactile" in model.llm.expert_names) is False
+
+
+def test_released_parameter_count():
+    total, per_module = count_params(get_model_config("ftp1_released"))
+    assert total == 3642360936
+    assert per_module["state_encoder"] == 8508416
+
+
+def test_sensor_adds_its_tokenizer_parameters():
+    """Each sensor key adds its own tokenizer; the shared T3 trunk comes with the first image sensor."""
+    base = get_model_config("ftp1_debug")
+    d_t = base.tactile_width
+    without_state = base.replace(tactile_sensors=tuple(s for s in base.tactile_sensors if s.type != "state"))
+    n_all, n_without_state = count_params(base)[0], count_params(without_state)[0]
+    d_in = 6 * (1 + base.fourier_dim)  # raw + Fourier features of the 6-D F/T reading
+    assert n_all - n_without_state == (d_in * 2 * d_t + 2 * d_t) + (4 * d_t * d_t + 2 * d_t) + (2 * d_t * d_t + d_t)
+    no_image = base.replace(tactile_sensors=tuple(s for s in base.tactile_sensors if s.type != "image"))
+    keep_trunk = no_image.replace(tactile_shared_trunk=True)
+    e, m = base.t3["width"], base.t3["mlp_dim"]
+    block = 4 * e + (3 * e * e + 3 * e) + (e * e + e) + (e * m + m) + (m * e + e)
+    trunk = base.t3["trunk_depth"] * block + 2 * e + (e * d_t + d_t)
+    assert count_params(keep_trunk)[0] - count_params(no_image)[0] == trunk
