@@ -17,7 +17,21 @@ BLOSC_DISK: dict[str, Any] = {"id": "blosc", "cname": "zstd", "clevel": 5, "shuf
 # FTP-1's default for a key missing from a compressor dict.
 BLOSC_DEFAULT: dict[str, Any] = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 0, "blocksize": 0}
 # FTP-1's get_default_image_compressor(): JPEG XL effort 3, distance 0.3 (lossy), decodingspeed 1.
-JPEGXL: dict[str, Any] = {"id": "imagecodecs_jpegxl", "effort": 3, "distance": 0.3, "decodingspeed": 1}
+# The key set is what FTP-1's .zarray holds; "lossless": False matters (imagecodecs' default is lossless).
+JPEGXL: dict[str, Any] = {
+    "id": "imagecodecs_jpegxl",
+    "level": None,
+    "effort": 3,
+    "distance": 0.3,
+    "lossless": False,
+    "decodingspeed": 1,
+    "photometric": None,
+    "planar": None,
+    "usecontainer": None,
+    "index": None,
+    "keeporientation": None,
+    "numthreads": None,
+}
 # Its fallback when libjxl is missing: JPEG 2000 level 50 (lossy).
 JPEG2K: dict[str, Any] = {"id": "imagecodecs_jpeg2k", "level": 50}
 

@@ -1,7 +1,7 @@
 """Image resizing as FTP-1's loader does it: ``cv2.resize(img, (W, H))`` with INTER_LINEAR, in numpy.
 
 For uint8 input this reproduces OpenCV's fixed-point bilinear path: half-pixel centres, per-axis
-coefficients rounded to 11 bits, an integer horizontal pass, and the SIMD vertical pass
+coefficients (border handling differs per axis, see ``_taps``) rounded to 11 bits, an integer horizontal pass, and the SIMD vertical pass
 ``((S0 >> 4) * b0 >> 16) + ((S1 >> 4) * b1 >> 16) + 2 >> 2``. Float input uses the same taps in float64.
 """
 
@@ -13,12 +13,22 @@ _COEF_BITS = 11
 _COEF_SCALE = 1 << _COEF_BITS
 
 
-def _taps(src: int, dst: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per output index: left/top source index, right/bottom source index, and their float32 weights."""
+def _taps(
+    src: int, dst: int, *, clamp_weights: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per output index: the two source indices and their float32 weights.
+
+    OpenCV zeroes the fractional weight at the borders for the horizontal axis only; vertically it keeps the
+    weight and clips the row indices, so a border row is a weighted sum of the same source row twice.
+    """
     scale = 1.0 / (dst / src)
     pos = ((np.arange(dst, dtype=np.float64) + 0.5) * scale - 0.5).astype(np.float32)
     i0 = np.floor(pos).astype(np.int64)
     frac = (pos - i0.astype(np.float32)).astype(np.float32)
+    if not clamp_weights:
+        i1 = np.clip(i0 + 1, 0, src - 1)
+        i0 = np.clip(i0, 0, src - 1)
+        return i0, i1, (np.float32(1.0) - frac).astype(np.float32), frac
     low = i0 < 0
     frac[low] = 0.0
     i0[low] = 0
@@ -46,8 +56,8 @@ def resize_linear(image: np.ndarray, height: int, width: int) -> np.ndarray:
     if (h, w) == (height, width):
         out = img.copy()
         return out[..., 0] if squeeze else out
-    x0, x1, ax0, ax1 = _taps(w, width)
-    y0, y1, by0, by1 = _taps(h, height)
+    x0, x1, ax0, ax1 = _taps(w, width, clamp_weights=True)
+    y0, y1, by0, by1 = _taps(h, height, clamp_weights=False)
     if img.dtype == np.uint8:
         ia0 = np.rint(ax0 * _COEF_SCALE).astype(np.int64)
         ia1 = np.rint(ax1 * _COEF_SCALE).astype(np.int64)

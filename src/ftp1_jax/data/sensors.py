@@ -41,10 +41,14 @@ class SensorSpec:
         if not self.name or "/" in self.name:
             raise ValueError(f"SensorSpec: bad sensor name {self.name!r}")
         if self.type not in TACTILE_TYPES:
-            raise ValueError(f"SensorSpec {self.name}: type must be one of {TACTILE_TYPES}, found {self.type!r}")
+            raise ValueError(
+                f"SensorSpec {self.name}: type must be one of {TACTILE_TYPES}, found {self.type!r}"
+            )
         shape = tuple(int(s) for s in self.per_area_shape)
         if not shape or any(s <= 0 for s in shape):
-            raise ValueError(f"SensorSpec {self.name}: per_area_shape must be non-empty positive, found {shape}")
+            raise ValueError(
+                f"SensorSpec {self.name}: per_area_shape must be non-empty positive, found {shape}"
+            )
         if self.type == "image" and shape != (IMAGE_SIZE, IMAGE_SIZE, 3):
             raise ValueError(
                 f"SensorSpec {self.name}: image sensors are delivered as (224, 224, 3) by the loader, found {shape}"
@@ -169,6 +173,8 @@ def register_sensor(
         spec = SensorSpec(name, type, tuple(per_area_shape), tuple(areas), description=description)
     reg = _registry()
     if spec.name in reg and reg[spec.name] != spec and not overwrite:
-        raise ValueError(f"sensor {spec.name!r} is already registered as {reg[spec.name]}; pass overwrite=True")
+        raise ValueError(
+            f"sensor {spec.name!r} is already registered as {reg[spec.name]}; pass overwrite=True"
+        )
     reg[spec.name] = spec
     return spec

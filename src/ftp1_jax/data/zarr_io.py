@@ -52,9 +52,13 @@ class _ZarrArray:
         except (OSError, json.JSONDecodeError) as err:
             raise DataError(f"cannot read zarr array metadata: {where(path=meta_file)}: {err}") from err
         if meta.get("zarr_format") != 2:
-            raise DataError(f"expected zarr_format 2, found {meta.get('zarr_format')!r}: {where(path=meta_file)}")
+            raise DataError(
+                f"expected zarr_format 2, found {meta.get('zarr_format')!r}: {where(path=meta_file)}"
+            )
         if meta.get("order", "C") != "C":
-            raise DataError(f"only C-order zarr arrays are supported, found {meta['order']!r}: {where(path=meta_file)}")
+            raise DataError(
+                f"only C-order zarr arrays are supported, found {meta['order']!r}: {where(path=meta_file)}"
+            )
         self.shape = tuple(int(s) for s in meta["shape"])
         self.chunks = tuple(int(c) for c in meta["chunks"])
         self.dtype = np.dtype(meta["dtype"]) if meta["dtype"] != "|O" else np.dtype(object)
@@ -95,9 +99,12 @@ class _ZarrArray:
                 buf = f.decode(buf)
             if self.dtype == object:
                 arr = np.asarray(buf, dtype=object).reshape(self.chunks)
+            elif isinstance(buf, np.ndarray):
+                arr = (
+                    np.ascontiguousarray(buf).reshape(-1).view(np.uint8).view(self.dtype).reshape(self.chunks)
+                )
             else:
-                arr = np.frombuffer(memoryview(np.ascontiguousarray(buf)).cast("B"), dtype=self.dtype)
-                arr = arr.reshape(self.chunks)
+                arr = np.frombuffer(buf, dtype=self.dtype).reshape(self.chunks)
         except Exception as err:
             codec = (self.compressor_config or {}).get("id", "none")
             raise DataError(
@@ -112,7 +119,9 @@ class _ZarrArray:
     def read_range(self, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) as a fresh array of shape (stop - start, *shape[1:])."""
         if not 0 <= start <= stop <= len(self):
-            raise DataError(f"frame range [{start}, {stop}) outside [0, {len(self)}): {where(path=self.path)}")
+            raise DataError(
+                f"frame range [{start}, {stop}) outside [0, {len(self)}): {where(path=self.path)}"
+            )
         c = self.chunks[0]
         out = np.empty((stop - start, *self.shape[1:]), dtype=self.dtype)
         pos = start
@@ -157,9 +166,13 @@ class ZarrEpisodeReader:
         ends_arr = _ZarrArray(ends_dir)
         ends = ends_arr.read_range(0, len(ends_arr)).astype(np.int64)
         if ends.ndim != 1:
-            raise DataError(f"meta/episode_ends must be 1-D, found shape {ends.shape}: {where(path=ends_dir)}")
+            raise DataError(
+                f"meta/episode_ends must be 1-D, found shape {ends.shape}: {where(path=ends_dir)}"
+            )
         if ends.size and (ends[0] < 0 or np.any(np.diff(ends) < 0)):
-            raise DataError(f"meta/episode_ends must be non-decreasing and >= 0, found {ends.tolist()}: {where(path=ends_dir)}")
+            raise DataError(
+                f"meta/episode_ends must be non-decreasing and >= 0, found {ends.tolist()}: {where(path=ends_dir)}"
+            )
         self.episode_ends = ends
         self.episode_starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
         data_dir = self.path / "data"
@@ -223,7 +236,9 @@ class ZarrEpisodeReader:
         try:
             return self._arrays[key]
         except KeyError:
-            raise DataError(f"missing key (have {sorted(self._arrays)}): {where(path=self.path, key=key)}") from None
+            raise DataError(
+                f"missing key (have {sorted(self._arrays)}): {where(path=self.path, key=key)}"
+            ) from None
 
     # ----------------------------------------------------------------- reading
     def read(self, key: str, episode: int, steps: int | slice | np.ndarray | list[int]) -> np.ndarray:
@@ -233,7 +248,9 @@ class ZarrEpisodeReader:
         arr = self._array(key)
         if isinstance(steps, (int, np.integer)):
             if not 0 <= steps < length:
-                raise DataError(f"step outside [0, {length}): {where(path=self.path, key=key, episode=episode, step=int(steps))}")
+                raise DataError(
+                    f"step outside [0, {length}): {where(path=self.path, key=key, episode=episode, step=int(steps))}"
+                )
             return arr.read_range(start + int(steps), start + int(steps) + 1)[0]
         if isinstance(steps, slice):
             lo, hi, stride = steps.indices(length)
@@ -275,7 +292,9 @@ class ZarrEpisodeWriter:
         the first episode.
     """
 
-    def __init__(self, path: str | os.PathLike, *, image_codec: str = "jpegxl", chunk_steps: int | None = None):
+    def __init__(
+        self, path: str | os.PathLike, *, image_codec: str = "jpegxl", chunk_steps: int | None = None
+    ):
         if image_codec not in IMAGE_CODECS:
             raise ValueError(f"image_codec must be one of {sorted(IMAGE_CODECS)}, found {image_codec!r}")
         if chunk_steps is not None and chunk_steps < 1:
@@ -325,7 +344,9 @@ class ZarrEpisodeWriter:
         lengths = {k: (v.shape[0] if v.ndim else None) for k, v in arrays.items()}
         t_values = set(lengths.values())
         if len(t_values) != 1 or None in t_values:
-            raise DataError(f"all arrays must be time-major with one length T, found {lengths}: {where(path=self.path, episode=episode)}")
+            raise DataError(
+                f"all arrays must be time-major with one length T, found {lengths}: {where(path=self.path, episode=episode)}"
+            )
         t = t_values.pop()
         if t == 0:
             raise DataError(f"episode of length 0: {where(path=self.path, episode=episode)}")
@@ -361,7 +382,9 @@ class ZarrEpisodeWriter:
                     f"sub_task_instruction, found dtype {arr.dtype}: {where(path=self.path, key=key, episode=episode)}"
                 )
         elif arr.dtype.kind not in "biuf":
-            raise DataError(f"unsupported dtype {arr.dtype}: {where(path=self.path, key=key, episode=episode)}")
+            raise DataError(
+                f"unsupported dtype {arr.dtype}: {where(path=self.path, key=key, episode=episode)}"
+            )
 
     def _new_meta(self, key: str, arr: np.ndarray) -> dict[str, Any]:
         codec = IMAGE_CODECS[self.image_codec]
@@ -393,7 +416,9 @@ class ZarrEpisodeWriter:
             )
         if want_dtype.kind == "U":
             if arr.dtype.kind != "U":
-                raise DataError(f"expected a string array, found {arr.dtype}: {where(path=self.path, key=key, episode=episode)}")
+                raise DataError(
+                    f"expected a string array, found {arr.dtype}: {where(path=self.path, key=key, episode=episode)}"
+                )
             width = want_dtype.itemsize // 4
             lens = np.char.str_len(arr)
             if lens.size and int(lens.max()) > width:
@@ -406,7 +431,9 @@ class ZarrEpisodeWriter:
             return arr.astype(want_dtype)
         if arr.dtype != want_dtype:
             if not np.can_cast(arr.dtype, want_dtype, casting="same_kind"):
-                raise DataError(f"dtype {arr.dtype} differs from the store's {want_dtype}: {where(path=self.path, key=key, episode=episode)}")
+                raise DataError(
+                    f"dtype {arr.dtype} differs from the store's {want_dtype}: {where(path=self.path, key=key, episode=episode)}"
+                )
             arr = arr.astype(want_dtype)
         return arr
 
@@ -450,7 +477,7 @@ class ZarrEpisodeWriter:
         d = self.path / "meta" / "episode_ends"
         d.mkdir(parents=True, exist_ok=True)
         ends = np.asarray(self._episode_ends, dtype="<i8")
-        chunk = max(1, int(math.ceil(len(ends) * 1.5)))
+        chunk = max(1, math.ceil(len(ends) * 1.5))
         meta = {
             "shape": [len(ends)],
             "chunks": [chunk],

@@ -66,7 +66,9 @@ def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
     """Shepperd's method: (..., 3, 3) -> (..., 4) as (x, y, z, w), unit norm."""
     flat = m.reshape(-1, 3, 3)
     out = np.empty((flat.shape[0], 4))
-    diag = np.stack([flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2], flat[:, 0, 0] + flat[:, 1, 1] + flat[:, 2, 2]], -1)
+    diag = np.stack(
+        [flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2], flat[:, 0, 0] + flat[:, 1, 1] + flat[:, 2, 2]], -1
+    )
     choice = np.argmax(diag, axis=-1)
     for n, (r, c) in enumerate(zip(flat, choice)):
         if c == 3:

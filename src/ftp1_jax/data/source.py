@@ -1,0 +1,192 @@
+"""One domain as a random-access source of model-ready samples (a Grain ``RandomAccessDataSource``).
+
+``DomainSource(domain, spec, stats)`` indexes the frames of a domain folder the way FTP-1 does: ``*.zarr``
+children in ``os.listdir`` order, the first ``int(n_episodes * use_trajectory_ratio)`` episodes of each file,
+every frame of each (minus frames where both ``lefthand_used`` and ``righthand_used`` are false, when both
+keys exist). ``source[i]`` builds the sample of frame ``i`` (see ``to_model_sample`` for its keys).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from collections.abc import Sequence
+
+import numpy as np
+
+from ftp1_jax.data.config import DomainConfig
+from ftp1_jax.data.errors import DataError
+from ftp1_jax.data.normalize import NormStats
+from ftp1_jax.data.normalize import image_affine
+from ftp1_jax.data.normalize import normalize
+from ftp1_jax.data.normalize import tactile_stats_key
+from ftp1_jax.data.sample import RawSample
+from ftp1_jax.data.sample import SampleSpec
+from ftp1_jax.data.sample import build_raw_sample
+from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+
+
+def list_zarr_files(folder: str | os.PathLike) -> list[pathlib.Path]:
+    """Direct children ending in ``.zarr``, in ``os.listdir`` order (as FTP-1; not sorted)."""
+    folder = pathlib.Path(folder)
+    if not folder.is_dir():
+        raise DataError(f"domain folder does not exist: {folder}")
+    files = [folder / n for n in os.listdir(folder) if n.endswith(".zarr")]
+    if not files:
+        raise DataError(f"domain folder holds no *.zarr: {folder}")
+    return files
+
+
+def to_model_sample(raw: RawSample, normed: dict, *, domain: str, domain_id: int, norm_domain: str) -> dict:
+    """Flat dict handed to the model (one sample; a batch stacks these along a new axis 0):
+
+    - ``state`` (T_s, 120) float32 normalised; ``state_mask`` (T_s,) bool
+    - ``actions`` (H, 120) float32 normalised; ``action_mask`` (H, 120) float32 (1 = supervised)
+    - ``images/<cam>_<i>`` (h, w, 3) uint8; ``image_masks/<cam>_<i>`` bool
+    - ``tactile/<key>`` (T_t, N, *D) float32 normalised; ``tactile_area/<key>`` (N,) int32 (0..47);
+      ``tactile_present/<key>`` bool; ``tactile_sensor/<key>``, ``tactile_type/<key>`` str
+    - ``prompt`` str; ``domain`` str; ``domain_id`` int32; ``norm_domain`` str
+
+    With ``tactile_images_on_device``, image-type tactile entries stay uint8 (T_t, N, 224, 224, 3) and come
+    with ``tactile_affine/<key>`` (2, C) float32 [scale; offset] and ``tactile_clip/<key>`` float32: the
+    model computes ``clip(x * scale + offset, -clip, clip)`` (equal to host normalisation up to float32
+    rounding, ~1e-6).
+    """
+    out: dict = {
+        "state": np.asarray(normed["state"], dtype=np.float32),
+        "state_mask": np.ones(raw.state.shape[0], dtype=bool),
+        "actions": np.asarray(normed["actions"], dtype=np.float32),
+        "action_mask": raw.action_mask.astype(np.float32),
+        "prompt": raw.prompt,
+        "domain": domain,
+        "domain_id": np.int32(domain_id),
+        "norm_domain": norm_domain,
+    }
+    for k, img in raw.images.items():
+        out[f"images/{k}"] = img
+        out[f"image_masks/{k}"] = np.True_
+    for k, arr in normed["tactile"].items():
+        out[f"tactile/{k}"] = arr if arr.dtype == np.uint8 else np.asarray(arr, dtype=np.float32)
+        out[f"tactile_area/{k}"] = raw.tactile_function_area[k]
+        out[f"tactile_present/{k}"] = np.True_
+        out[f"tactile_sensor/{k}"] = raw.tactile_sensor[k]
+        out[f"tactile_type/{k}"] = raw.tactile_type[k]
+    return out
+
+
+class DomainSource:
+    """Random access to the samples of one domain entry; ``len`` = number of indexed frames."""
+
+    def __init__(
+        self,
+        domain: DomainConfig,
+        spec: SampleSpec,
+        stats: Sequence[NormStats] | None,
+        *,
+        domain_id: int = 0,
+        episodes: Sequence[int] | None = None,
+        load_images: bool = True,
+        tactile_images_on_device: bool = False,
+    ):
+        self.domain = domain
+        self.tactile_images_on_device = tactile_images_on_device
+        self.spec = spec
+        self.stats = list(stats) if stats is not None else None
+        self.domain_id = domain_id
+        self.load_images = load_images
+        self.files = list_zarr_files(domain.path)
+        self.readers = [ZarrEpisodeReader(f) for f in self.files]
+        rows = []  # (file, episode, step, counter)
+        counter = 0
+        keep_set = set(episodes) if episodes is not None else None
+        for fi, r in enumerate(self.readers):
+            n_keep = int(r.num_episodes * domain.use_trajectory_ratio)
+            both = "lefthand_used" in r and "righthand_used" in r
+            for e in range(n_keep):
+                if keep_set is None or counter in keep_set:
+                    length = r.episode_length(e)
+                    steps = np.arange(length)
+                    if both:
+                        used = r.read("lefthand_used", e, slice(None)).astype(bool) | r.read(
+                            "righthand_used", e, slice(None)
+                        ).astype(bool)
+                        steps = steps[used]
+                    rows.append(
+                        np.stack(
+                            [
+                                np.full_like(steps, fi),
+                                np.full_like(steps, e),
+                                steps,
+                                np.full_like(steps, counter),
+                            ],
+                            1,
+                        )
+                    )
+                counter += 1
+        self.num_episodes = counter
+        self.index = np.concatenate(rows, 0) if rows else np.zeros((0, 4), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    def locate(self, i: int) -> tuple[int, int, int]:
+        """(file index, episode in file, step in episode) of sample ``i``."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"domain {self.domain.name}: index {i} outside [0, {len(self)})")
+        fi, e, s, _ = self.index[i]
+        return int(fi), int(e), int(s)
+
+    def raw(self, i: int) -> RawSample:
+        fi, e, s = self.locate(i)
+        return build_raw_sample(
+            self.readers[fi],
+            e,
+            s,
+            self.spec,
+            domain_name=self.domain.name,
+            dataset=self.domain.name,
+            load_images=self.load_images,
+        )
+
+    def __getitem__(self, i: int) -> dict:
+        raw = self.raw(int(i))
+        sample = {
+            "state": raw.state,
+            "actions": raw.actions,
+            "tactile": raw.tactile,
+            "tactile_sensor": raw.tactile_sensor,
+            "tactile_type": raw.tactile_type,
+            "tactile_function_area": raw.tactile_function_area,
+        }
+        device_images = {}
+        if self.tactile_images_on_device and self.stats is not None:
+            device_images = {k: v for k, v in raw.tactile.items() if raw.tactile_type[k] == "image"}
+            sample["tactile"] = {k: v for k, v in raw.tactile.items() if k not in device_images}
+        normed = normalize(sample, self.stats) if self.stats is not None else sample
+        normed["tactile"] = {**normed["tactile"], **device_images}
+        out = to_model_sample(
+            raw,
+            normed,
+            domain=self.domain.name,
+            domain_id=self.domain_id,
+            norm_domain=self.domain.norm_domain,
+        )
+        for k in device_images:
+            affine, clip = self._affine(k, raw)
+            out[f"tactile_affine/{k}"] = affine
+            out[f"tactile_clip/{k}"] = np.float32(clip)
+        out["data_index"] = np.int64(i)
+        return out
+
+    def _affine(self, name: str, raw: RawSample) -> tuple[np.ndarray, float]:
+        probe = {
+            "tactile": {name: raw.tactile[name]},
+            "tactile_sensor": raw.tactile_sensor,
+            "tactile_type": raw.tactile_type,
+            "tactile_function_area": raw.tactile_function_area,
+        }
+        for s in self.stats or []:
+            key = tactile_stats_key(name, probe, s)
+            if key is not None:
+                return image_affine(s.params["tactile"][key], s.norm_type, raw.tactile[name].shape[-1])
+        raise DataError(f"no tactile norm stats for image entry {name!r} of domain {self.domain.name}")

@@ -1,0 +1,174 @@
+"""The trainer's batch form: one dict per step with rows [i*B, (i+1)*B) for local device i (one domain each).
+
+Device batches of different domains have different tactile groups and cameras, so they are merged over a
+**schema** fixed up front (from sample 0 of every entry): tactile arrays are keyed by tokenizer key
+``K = <sensor>_<type>_<per-area shape>`` (the key of the model's encoder), every group of a sample with key K
+is concatenated along the area axis (right hand first, groups sorted by name) and padded to the largest
+area count ``N_K`` of any domain. Per step (R = local devices * B rows):
+
+- ``state`` (R, T_s, 120) f32, ``state_mask`` (R, T_s) bool, ``actions`` / ``action_mask`` (R, H, 120) f32
+- ``images/<cam>_<i>`` (R, h, w, 3) uint8 for the union of cameras; ``image_masks/<cam>_<i>`` (R,) bool
+  (False where the row's domain has no such camera; the frame is then zeros)
+- ``tactile/<K>`` (R, T_t, N_K, *D) f32 (uint8 for image keys with ``tactile_images_on_device``)
+- ``tactile_area/<K>`` (R, N_K) int32 slots 0..47, -1 for padding; ``tactile_area_mask/<K>`` (R, N_K) bool
+- ``tactile_present/<K>`` (R,) bool: the row's domain has sensor K (the trainer's per-encoder gradient gate)
+- ``tactile_affine/<K>`` (R, 2, C) f32, ``tactile_clip/<K>`` (R,) f32 (image keys, on-device mode only)
+- ``domain_id`` (R,) int32, ``data_index`` (R,) int64, ``prompt`` / ``domain`` / ``norm_domain`` (R,) ``<U``
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ftp1_jax.data.errors import DataError
+from ftp1_jax.data.pipeline import DomainBatchIterator
+from ftp1_jax.data.sensors import make_tokenizer_key
+
+_PASS = (
+    "state",
+    "state_mask",
+    "actions",
+    "action_mask",
+    "domain_id",
+    "data_index",
+    "prompt",
+    "domain",
+    "norm_domain",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileSlot:
+    """Schema of one tokenizer key: frames, max areas, per-area shape, dtype."""
+
+    frames: int
+    areas: int
+    shape: tuple[int, ...]
+    dtype: str
+    on_device: bool
+
+
+def _groups_by_key(sample: dict) -> dict[str, list[str]]:
+    """{tokenizer key: [group names]} of one sample (right hand first, then sorted names)."""
+    out: dict[str, list[str]] = {}
+    names = sorted(k.split("/", 1)[1] for k in sample if k.startswith("tactile/"))
+    names.sort(key=lambda n: (not n.startswith("right_"), n))
+    for n in names:
+        arr = sample[f"tactile/{n}"]
+        key = make_tokenizer_key(
+            str(sample[f"tactile_sensor/{n}"]), str(sample[f"tactile_type/{n}"]), arr.shape[2:]
+        )
+        out.setdefault(key, []).append(n)
+    return out
+
+
+def build_schema(
+    samples: Sequence[dict],
+) -> tuple[dict[str, TactileSlot], dict[str, tuple[tuple[int, ...], str]]]:
+    """(tactile schema per tokenizer key, camera schema {key: (shape, dtype)}) from one sample per entry."""
+    tactile: dict[str, TactileSlot] = {}
+    cams: dict[str, tuple[tuple[int, ...], str]] = {}
+    for s in samples:
+        for key, names in _groups_by_key(s).items():
+            arrs = [s[f"tactile/{n}"] for n in names]
+            slot = TactileSlot(
+                arrs[0].shape[0],
+                sum(a.shape[1] for a in arrs),
+                tuple(arrs[0].shape[2:]),
+                str(arrs[0].dtype),
+                f"tactile_affine/{names[0]}" in s,
+            )
+            old = tactile.get(key)
+            if old is not None and (old.frames, old.shape, old.dtype) != (
+                slot.frames,
+                slot.shape,
+                slot.dtype,
+            ):
+                raise DataError(
+                    f"tactile key {key}: domains disagree on frames/shape/dtype ({old} vs {slot})"
+                )
+            tactile[key] = slot if old is None or slot.areas > old.areas else old
+        for k, v in s.items():
+            if k.startswith("images/"):
+                prev = cams.setdefault(k, (v.shape, str(v.dtype)))
+                if prev != (v.shape, str(v.dtype)):
+                    raise DataError(
+                        f"camera {k}: domains disagree on shape/dtype ({prev} vs {v.shape}, {v.dtype})"
+                    )
+    return tactile, cams
+
+
+def stack_device_batches(
+    batches: Sequence[dict], tactile: dict[str, TactileSlot], cams: dict[str, tuple[tuple[int, ...], str]]
+) -> dict[str, np.ndarray]:
+    """Merge per-device one-domain batches (each (B, ...)) into one dict of (R, ...) arrays (module doc)."""
+    out: dict[str, list[np.ndarray]] = {}
+    for b in batches:
+        rows = len(b["domain_id"])
+        for k in _PASS:
+            out.setdefault(k, []).append(b[k])
+        for cam, (shape, dtype) in cams.items():
+            present = cam in b
+            out.setdefault(cam, []).append(b[cam] if present else np.zeros((rows, *shape), dtype=dtype))
+            mk = "image_masks/" + cam.split("/", 1)[1]
+            out.setdefault(mk, []).append(b[mk] if present else np.zeros(rows, dtype=bool))
+        first = {k: v[0] for k, v in b.items()}
+        groups = _groups_by_key(first)
+        for key, slot in tactile.items():
+            data = np.zeros((rows, slot.frames, slot.areas, *slot.shape), dtype=slot.dtype)
+            area = np.full((rows, slot.areas), -1, dtype=np.int32)
+            names = groups.get(key, [])
+            pos = 0
+            for n in names:
+                arr = b[f"tactile/{n}"]
+                k_n = arr.shape[2]
+                data[:, :, pos : pos + k_n] = arr
+                area[:, pos : pos + k_n] = b[f"tactile_area/{n}"]
+                pos += k_n
+            out.setdefault(f"tactile/{key}", []).append(data)
+            out.setdefault(f"tactile_area/{key}", []).append(area)
+            out.setdefault(f"tactile_area_mask/{key}", []).append(area >= 0)
+            out.setdefault(f"tactile_present/{key}", []).append(np.full(rows, bool(names)))
+            if slot.on_device:
+                aff = (
+                    b[f"tactile_affine/{names[0]}"]
+                    if names
+                    else np.zeros((rows, 2, slot.shape[-1]), np.float32)
+                )
+                clip = b[f"tactile_clip/{names[0]}"] if names else np.zeros(rows, np.float32)
+                out.setdefault(f"tactile_affine/{key}", []).append(aff)
+                out.setdefault(f"tactile_clip/{key}", []).append(clip)
+    return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+
+
+class StackedBatchIterator:
+    """The trainer's ``BatchIterator``: ``next`` gives one stacked dict per step (module docstring)."""
+
+    def __init__(self, inner: DomainBatchIterator):
+        self.inner = inner
+        self.tactile, self.cams = build_schema([s[0] for s in inner.sources])
+        self.domain_names = [s.domain.name for s in inner.sources]
+
+    def __iter__(self) -> StackedBatchIterator:
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        return stack_device_batches(next(self.inner), self.tactile, self.cams)
+
+    def get_state(self) -> dict[str, Any]:
+        return self.inner.get_state()
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.inner.set_state(state)
+
+    def norm_stats(self) -> dict[str, Any]:
+        """{norm_domain: [per-domain stats JSON, shared stats JSON]} (FTP-1 format), for checkpoints/exports."""
+        out: dict[str, Any] = {}
+        for s in self.inner.sources:
+            if s.stats is not None:
+                out.setdefault(s.domain.norm_domain, [x.to_json() for x in s.stats])
+        return out
