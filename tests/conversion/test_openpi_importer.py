@@ -12,9 +12,9 @@ import pytest
 from ftp1_jax.conversion import openpi as openpi_conv
 from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.models.config import ModelConfig
-from ftp1_jax.models.loading import init_params
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.loading import param_shapes
+from ftp1_jax.models.loading import random_params
 from ftp1_jax.shared import params_io
 from ftp1_jax.tools.parity_openpi import model_config_from_fixture
 
@@ -102,7 +102,7 @@ def test_bfloat16_source_is_read_and_cast(fixture_params):
 def test_round_trip_other_geometry_through_disk(tmp_path, variant):
     """ours -> openpi layout -> orbax on disk -> importer -> ours, bit for bit, on a geometry unlike the fixtures."""
     cfg = dataclasses.replace(ODD, variant=variant)
-    ours = init_params(cfg, seed=3)
+    ours = random_params(cfg, seed=3)
     src = tmp_path / "openpi_ckpt"
     exported = openpi_conv.to_openpi(ours)
     params_io.save_params(

@@ -8,11 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
 
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
-from ftp1_jax.models.loading import randomize_constant_params
+from ftp1_jax.models.loading import random_model
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
 from ftp1_jax.tools.param_count import count_params
@@ -34,7 +33,10 @@ def make_obs(cfg, b=2, seed=0, tactile_scale=1.0, present=None):
             values = tactile_scale * rng.standard_normal((b, n, *sensor.shape)).astype(np.float32)
         p = np.ones(b, bool) if present is None else np.asarray(present.get(sensor.sensor, [True] * b))
         groups[sensor.sensor] = TactileGroup(
-            sensor.key, jnp.asarray(values), jnp.asarray(np.tile(areas[sensor.sensor], (b, 1)), jnp.int32), jnp.asarray(p)
+            sensor.key,
+            jnp.asarray(values),
+            jnp.asarray(np.tile(areas[sensor.sensor], (b, 1)), jnp.int32),
+            jnp.asarray(p),
         )
     return Observation(
         images=images,
@@ -49,7 +51,7 @@ def make_obs(cfg, b=2, seed=0, tactile_scale=1.0, present=None):
 @pytest.fixture(scope="module")
 def ftp1():
     cfg = get_model_config("ftp1_debug")
-    return randomize_constant_params(cfg.create(nnx.Rngs(0))), cfg
+    return random_model(cfg), cfg
 
 
 def _all_outputs(model, obs, x_t, t):
@@ -57,9 +59,14 @@ def _all_outputs(model, obs, x_t, t):
     tactile = model.embed_tactile(obs)
     suffix, cond = model.embed_suffix(obs, x_t, t)
     full = attention.concat_layouts([prefix, tactile, suffix])
-    mask = attention.make_attention_mask(full.blocks, full.blocks, full.valid, full.valid, model.block_table())
+    mask = attention.make_attention_mask(
+        full.blocks, full.blocks, full.valid, full.valid, model.block_table()
+    )
     outs, _ = model.llm(
-        [prefix.tokens, tactile.tokens, suffix.tokens], attention.positions_from_valid(full.valid), mask, [None, None, cond]
+        [prefix.tokens, tactile.tokens, suffix.tokens],
+        attention.positions_from_valid(full.valid),
+        mask,
+        [None, None, cond],
     )
     return outs, prefix.valid, tactile.valid
 
@@ -107,7 +114,9 @@ def test_absent_sensor_group_does_not_reach_the_output(ftp1):
         obs,
         tactile={
             **obs.tactile,
-            "TinyTaxel": dataclasses.replace(obs.tactile["TinyTaxel"], values=jnp.full_like(obs.tactile["TinyTaxel"].values, jnp.nan)),
+            "TinyTaxel": dataclasses.replace(
+                obs.tactile["TinyTaxel"], values=jnp.full_like(obs.tactile["TinyTaxel"].values, jnp.nan)
+            ),
         },
     )
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
@@ -142,7 +151,7 @@ def test_masked_loss_counts_only_supervised_dims(ftp1):
 @pytest.mark.parametrize("name", ["tactile_vla_debug", "pi05_ftp1_debug"])
 def test_baseline_variants_run(name):
     cfg = get_model_config(name)
-    model = randomize_constant_params(cfg.create(nnx.Rngs(0)))
+    model = random_model(cfg)
     obs = make_obs(cfg)
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     v = jax.jit(model.velocity_full)(obs, x, jnp.full((2,), 0.5))
@@ -163,7 +172,9 @@ def test_sensor_adds_its_tokenizer_parameters():
     without_state = base.replace(tactile_sensors=tuple(s for s in base.tactile_sensors if s.type != "state"))
     n_all, n_without_state = count_params(base)[0], count_params(without_state)[0]
     d_in = 6 * (1 + base.fourier_dim)  # raw + Fourier features of the 6-D F/T reading
-    assert n_all - n_without_state == (d_in * 2 * d_t + 2 * d_t) + (4 * d_t * d_t + 2 * d_t) + (2 * d_t * d_t + d_t)
+    assert n_all - n_without_state == (d_in * 2 * d_t + 2 * d_t) + (4 * d_t * d_t + 2 * d_t) + (
+        2 * d_t * d_t + d_t
+    )
     no_image = base.replace(tactile_sensors=tuple(s for s in base.tactile_sensors if s.type != "image"))
     keep_trunk = no_image.replace(tactile_shared_trunk=True)
     e, m = base.t3["width"], base.t3["mlp_dim"]

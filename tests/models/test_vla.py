@@ -8,11 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
 
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
-from ftp1_jax.models.loading import randomize_constant_params
+from ftp1_jax.models.loading import random_model
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.vla import masked_mse
 
@@ -37,7 +36,7 @@ def _obs(cfg, b=2, seed=0, prompt_len=(5, 3)):
 @pytest.fixture(scope="module", params=["pi05_debug", "pi0_debug"])
 def model_and_cfg(request):
     cfg = get_model_config(request.param)
-    return randomize_constant_params(cfg.create(nnx.Rngs(1))), cfg
+    return random_model(cfg, seed=1), cfg
 
 
 def test_cached_velocity_equals_full_forward(model_and_cfg):

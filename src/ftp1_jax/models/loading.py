@@ -23,8 +23,8 @@ def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], jax.ShapeDtypeStruct
 
 
 def init_params(cfg: ModelConfig, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
-    """Freshly initialised parameters (flat, numpy)."""
-    model = cfg.create(nnx.Rngs(seed))
+    """Freshly initialised parameters (the modules' own initialisers; flat, numpy)."""
+    model = create_model(cfg, seed)
     return {
         p: np.asarray(v) for p, v in params_io.flatten(nnx.to_pure_dict(nnx.state(model, nnx.Param))).items()
     }
@@ -71,3 +71,34 @@ def randomize_constant_params(model: nnx.Module, seed: int = 0, scale: float = 0
     ]
     nnx.update(model, jax.tree.unflatten(treedef, new))
     return model
+
+
+def create_model(cfg: ModelConfig, seed: int = 0) -> nnx.Module:
+    """Build a freshly initialised model with one jitted init (eager NNX init of many small arrays is slow on CPU)."""
+    graphdef, _ = nnx.split(abstract_model(cfg))
+    state = jax.jit(lambda: nnx.state(cfg.create(nnx.Rngs(seed))))()
+    return nnx.merge(graphdef, state)
+
+
+def random_params(cfg: ModelConfig, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
+    """Random parameters for every leaf, drawn with numpy (no JAX compilation): N(0, 1/fan_in) for matrices, N(0, 0.1)
+    for vectors (norm scales, biases), so that every path, adaRMS gates included, is numerically alive.
+
+    For tests and benchmarks; real training starts from ``create_model`` (the modules' own initialisers).
+    """
+    rng = np.random.default_rng(seed)
+    out = {}
+    for path, sds in param_shapes(cfg).items():
+        shape = tuple(sds.shape)
+        std = (
+            0.1
+            if len(shape) <= 1 or (len(shape) == 2 and path[-1] in ("scale", "bias"))
+            else shape[-2] ** -0.5
+        )
+        out[path] = (std * rng.standard_normal(shape)).astype(np.float32)
+    return out
+
+
+def random_model(cfg: ModelConfig, seed: int = 0) -> nnx.Module:
+    """``model_from_params(cfg, random_params(cfg, seed))``: a model with random weights, built without init cost."""
+    return model_from_params(cfg, random_params(cfg, seed))
