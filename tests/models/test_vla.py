@@ -159,3 +159,22 @@ def test_uint8_and_resized_images_are_accepted(model_and_cfg):
     assert seg.tokens.shape[1] == len(cfg.image_keys) * cfg.siglip.num_patches + cfg.token_len
     with pytest.raises(ValueError, match="lacks camera"):
         model.embed_prefix(dataclasses.replace(obs, images={}))
+
+
+def test_fused_attention_path_equals_einsum():
+    """jax.nn.dot_product_attention (the path the GPU's cuDNN kernel takes) gives openpi's einsum numbers."""
+    from ftp1_jax.models.loading import model_from_params
+    from ftp1_jax.models.loading import random_params
+
+    cfg = get_model_config("pi05_debug")
+    params = random_params(cfg, seed=4)
+    ref = model_from_params(cfg, params)
+    fused = model_from_params(cfg.replace(attention_impl="xla"), params)
+    obs = _obs(cfg)
+    x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.array([0.3, 0.8])
+    a = jax.jit(ref.velocity_full)(obs, x_t, t)
+    b = jax.jit(fused.velocity_full)(obs, x_t, t)
+    np.testing.assert_allclose(b, a, atol=1e-5)
+    with pytest.raises(ValueError, match="attention_impl"):
+        model_from_params(cfg.replace(attention_impl="flash"), params)

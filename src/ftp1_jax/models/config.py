@@ -59,6 +59,9 @@ class ModelConfig:
     state_dim: int | None = None
     dtype: str = "bfloat16"
     remat_policy: str = "nothing_saveable"
+    # "einsum": openpi's exact attention (parity tests); "xla" / "cudnn": jax.nn.dot_product_attention, the latter a
+    # fused kernel on GPU (bf16/fp16 only).
+    attention_impl: str = "einsum"
     # Tactile (ftp1 / tactile_vla): the encoders, their token width (None -> tactile expert width, or the VLM width
     # for tactile_vla) and the T3 image-encoder geometry.
     tactile_sensors: tuple[TactileSensorConfig, ...] = ()

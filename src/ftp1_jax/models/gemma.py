@@ -194,6 +194,19 @@ def attention_weights_einsum(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax
     return einops.rearrange(encoded, "B T K G H -> B T (K G) H")
 
 
+ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
+
+
+def attention_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, implementation: str) -> jax.Array:
+    """The same attention through ``jax.nn.dot_product_attention`` (``xla`` or the fused ``cudnn`` kernel).
+
+    q [B, T, N, H] (already scaled), k/v [B, S, K, H], mask [B, T, S]. Query rows with no visible key (padding) are
+    set to zero so that no kernel-specific value (cuDNN may return NaN there) reaches later layers.
+    """
+    out = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=implementation)
+    return jnp.where(jnp.any(mask, axis=-1)[:, :, None, None], out, 0).astype(v.dtype)
+
+
 def _gated_residual(x: jax.Array, y: jax.Array, gate: jax.Array | None) -> jax.Array:
     return x + y if gate is None else x + y * gate
 
@@ -201,7 +214,10 @@ def _gated_residual(x: jax.Array, y: jax.Array, gate: jax.Array | None) -> jax.A
 class Block(nnx.Module):
     """One transformer layer over all experts (weights per expert, attention shared)."""
 
-    def __init__(self, experts: Sequence[ExpertSpec], *, rngs: nnx.Rngs):
+    def __init__(self, experts: Sequence[ExpertSpec], *, attention_impl: str = "einsum", rngs: nnx.Rngs):
+        if attention_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"unknown attention_impl {attention_impl!r}; expected one of {ATTENTION_IMPLS}")
+        self.attention_impl = attention_impl
         self.expert_names = tuple(e.name for e in experts)
         self.head_dim = experts[0].config.head_dim
         self.experts = nnx.Dict({e.name: ExpertLayer(e, rngs=rngs) for e in experts})
@@ -240,7 +256,10 @@ class Block(nnx.Module):
             raise ValueError(
                 f"attention mask has shape {mask.shape}; expected (B, T, S) = {q.shape[:2] + k.shape[1:2]}"
             )
-        encoded = attention_weights_einsum(q, k, v, mask)
+        if self.attention_impl == "einsum":
+            encoded = attention_weights_einsum(q, k, v, mask)
+        else:
+            encoded = attention_fused(q, k, v, mask, self.attention_impl)
 
         out: list[jax.Array | None] = []
         start = 0
@@ -293,6 +312,7 @@ class Transformer(nnx.Module):
         vocab_size: int = PALIGEMMA_VOCAB_SIZE,
         dtype: str = "float32",
         remat_policy: str = "nothing_saveable",
+        attention_impl: str = "einsum",
         rngs: nnx.Rngs,
     ):
         if not experts:
@@ -317,7 +337,7 @@ class Transformer(nnx.Module):
         self.dtype = dtype
         self.remat_policy = remat_policy
         self.embedder = Embedder(vocab_size, first.width, rngs=rngs)
-        self.layers = make_stacked(lambda r: Block(experts, rngs=r), first.depth, rngs)
+        self.layers = make_stacked(lambda r: Block(experts, attention_impl=attention_impl, rngs=r), first.depth, rngs)
         self.final_norms = nnx.Dict(
             {e.name: RMSNorm(e.config.width, e.adarms_cond_dim, rngs=rngs) for e in experts}
         )

@@ -54,6 +54,7 @@ class VLA(nnx.Module):
             vocab_size=cfg.vocab_size,
             dtype=cfg.dtype,
             remat_policy=cfg.remat_policy,
+            attention_impl=cfg.attention_impl,
             rngs=rngs,
         )
         self.action_in_proj = nnx.Linear(cfg.action_dim, act.width, rngs=rngs)
