@@ -1,0 +1,121 @@
+"""From the data pipeline's batch dict to model inputs, and the training loss on it.
+
+The trainer's batch (``docs/data.md``, "the trainer's form") is a flat dict of arrays with R rows: ``state``
+(R, T, 120), ``actions`` / ``action_mask`` (R, H, 120), ``images/<cam>`` (R, h, w, 3) uint8 + ``image_masks/<cam>``,
+``tactile/<K>`` (R, T, N_K, *D) + ``tactile_area/<K>`` (R, N_K, -1 = padding) + ``tactile_present/<K>`` (R,) per
+tokenizer key K, and the prompt as ``tokenized_prompt`` / ``tokenized_prompt_mask`` (R, L), which
+``tokenize_batch`` adds on the host from the ``prompt`` strings.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ftp1_jax.models.config import ModelConfig
+from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.observation import TactileGroup
+
+
+def observation_from_batch(
+    batch: Mapping[str, Any], cfg: ModelConfig
+) -> tuple[Observation, jax.Array, jax.Array]:
+    """(Observation, actions (R, H, A), action_mask (R, H, A)) from a trainer batch; usable under jit."""
+    missing = [f"images/{k}" for k in cfg.image_keys if f"images/{k}" not in batch]
+    if missing:
+        have = sorted(k for k in batch if k.startswith("images/"))
+        raise KeyError(
+            f"batch lacks camera(s) {missing} that the model expects ({cfg.image_keys}); it has {have}"
+        )
+    for key in ("state", "actions", "action_mask", "tokenized_prompt", "tokenized_prompt_mask"):
+        if key not in batch:
+            raise KeyError(
+                f"batch lacks {key!r}; keys: {sorted(batch)} (run tokenize_batch on the host first)"
+            )
+    groups = {}
+    for sensor in cfg.tactile_sensors:
+        k = sensor.key
+        if f"tactile/{k}" not in batch:
+            continue
+        values = batch[f"tactile/{k}"]
+        if values.ndim == len(sensor.shape) + 3:  # (R, T, N, *D): history T must be 1
+            if values.shape[1] != 1:
+                raise ValueError(f"tactile/{k}: tactile history T={values.shape[1]} > 1 is not supported")
+            values = values[:, 0]
+        groups[k] = TactileGroup(
+            k,
+            values.astype(jnp.float32),
+            batch[f"tactile_area/{k}"].astype(jnp.int32),
+            batch[f"tactile_present/{k}"].astype(bool),
+        )
+    obs = Observation(
+        images={k: batch[f"images/{k}"] for k in cfg.image_keys},
+        image_masks={k: batch[f"image_masks/{k}"].astype(bool) for k in cfg.image_keys},
+        state=batch["state"].astype(jnp.float32),
+        tokenized_prompt=batch["tokenized_prompt"].astype(jnp.int32),
+        tokenized_prompt_mask=batch["tokenized_prompt_mask"].astype(bool),
+        tactile=groups,
+    )
+    return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
+
+
+def batch_loss(model, rng: jax.Array, batch: Mapping[str, Any]) -> jax.Array:
+    """FTP-1's masked flow-matching loss of one (device) batch. rng: a key or raw uint32[2] key data."""
+    if not jnp.issubdtype(jnp.asarray(rng).dtype, jax.dtypes.prng_key):
+        rng = jax.random.wrap_key_data(jnp.asarray(rng, jnp.uint32))
+    obs, actions, mask = observation_from_batch(batch, model.cfg)
+    return model.masked_loss(rng, obs, actions, mask)
+
+
+class ByteTokenizer:
+    """A dependency-free tokenizer for toy configs: BOS, then UTF-8 bytes shifted past the specials, modulo vocab.
+
+    Real runs use ``PaligemmaTokenizer`` with PaliGemma's sentencepiece model; this one only needs to be
+    deterministic and injective enough for a small vocabulary.
+    """
+
+    def __init__(self, vocab_size: int, max_len: int):
+        if vocab_size < 8:
+            raise ValueError(f"ByteTokenizer needs a vocabulary of at least 8 ids, got {vocab_size}")
+        self.vocab_size = vocab_size
+        self.max_len = max_len
+
+    def tokenize(self, prompt: str, state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(ids [max_len] int32, mask [max_len] bool); ``state`` is ignored (no discrete-state prompt)."""
+        del state
+        ids = [2] + [3 + (b % (self.vocab_size - 3)) for b in prompt.strip().encode("utf-8")]
+        ids = ids[: self.max_len]
+        out = np.zeros(self.max_len, np.int32)
+        out[: len(ids)] = ids
+        return out, np.arange(self.max_len) < len(ids)
+
+
+def make_tokenizer(cfg: ModelConfig, tokenizer_path: str | None = None):
+    """PaliGemma's sentencepiece tokenizer when a model file is given, else the toy byte tokenizer."""
+    if tokenizer_path:
+        from ftp1_jax.models.tokenizer import PaligemmaTokenizer
+
+        return PaligemmaTokenizer(tokenizer_path, max_len=cfg.token_len)
+    return ByteTokenizer(cfg.vocab_size, cfg.token_len)
+
+
+def tokenize_batch(batch: dict[str, np.ndarray], tokenizer) -> dict[str, np.ndarray]:
+    """Host step: ``prompt`` strings (R,) -> ``tokenized_prompt`` (R, L) int32 and ``tokenized_prompt_mask`` (R, L)."""
+    if "tokenized_prompt" in batch:
+        return batch
+    if "prompt" not in batch:
+        raise KeyError(f"batch has neither 'prompt' nor 'tokenized_prompt'; keys: {sorted(batch)}")
+    pairs = [tokenizer.tokenize(str(p)) for p in np.asarray(batch["prompt"]).reshape(-1)]
+    out = dict(batch)
+    out["tokenized_prompt"] = np.stack([p[0] for p in pairs])
+    out["tokenized_prompt_mask"] = np.stack([p[1] for p in pairs])
+    return out
+
+
+def numeric_only(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Drop string / object arrays (domain names, sensors, prompts) that cannot enter a jitted step."""
+    return {k: v for k, v in batch.items() if np.asarray(v).dtype.kind not in "USO"}
