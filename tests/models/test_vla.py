@@ -133,7 +133,7 @@ def test_loss_conventions(model_and_cfg):
     model, cfg = model_and_cfg
     obs = _obs(cfg)
     actions = jax.random.normal(jax.random.key(5), (2, cfg.action_horizon, cfg.action_dim))
-    per_step = jax.jit(lambda r, o, a: model.compute_loss(r, o, a))(jax.random.key(3), obs, actions)
+    per_step = jax.jit(lambda r, o, a: model.per_step_loss(r, o, a))(jax.random.key(3), obs, actions)
     assert per_step.shape == (2, cfg.action_horizon)
     mask = jnp.zeros_like(actions).at[..., :3].set(1.0)
     sq = jnp.arange(2 * cfg.action_horizon * cfg.action_dim, dtype=jnp.float32).reshape(actions.shape)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import pathlib
 
 from ftp1_jax.conversion import openpi as openpi_conv
+from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.conversion.tree_map import ConversionReport
 from ftp1_jax.conversion.tree_map import Skip
 from ftp1_jax.conversion.tree_map import Target
@@ -73,3 +74,25 @@ def convert_openpi_to_ftp1(
     flat, report = convert_openpi_to_ftp1_params(openpi_conv.read_openpi_params(src), cfg, seed=seed)
     params_io.save_params(pathlib.Path(dst) / "params", params_io.unflatten(flat))
     return report
+
+
+def load_pi05_params(path: str | pathlib.Path, model_config: ModelConfig | None = None) -> dict:
+    """The trainer's ``init.pi05_checkpoint`` loader: every openpi leaf as our nested dict (numpy).
+
+    With ``model_config`` given, adaRMS kernels are widened to its condition width (FTP-1's [state | time]); which
+    leaves are kept fresh (action projections, the tactile branch) is the trainer's ``init.reinit`` /
+    ``init.allow_missing`` decision.
+    """
+    out = {}
+    for key, value in openpi_conv.read_openpi_params(path).items():
+        decision = openpi_conv.RULES(key)
+        if decision is None:
+            raise ConversionError(f"{path}: openpi key {key!r} has no counterpart in our model")
+        if isinstance(decision, Skip):
+            continue
+        value = decision.transform(value) if decision.transform is not None else value
+        if model_config is not None and openpi_conv.ADARMS_KERNEL.fullmatch(key):
+            if value.shape[-2] != model_config.adarms_cond_dim:
+                value = openpi_conv.adarms_rows_for_wider_condition(value, model_config.adarms_cond_dim)
+        out[decision.path] = value
+    return params_io.unflatten(out)

@@ -95,7 +95,9 @@ class ByteTokenizer:
 
 
 def make_tokenizer(cfg: ModelConfig, tokenizer_path: str | None = None):
-    """PaliGemma's sentencepiece tokenizer when a model file is given, else the toy byte tokenizer."""
+    """PaliGemma's sentencepiece tokenizer when a model file is given (argument or ``cfg.tokenizer_path``), else the
+    toy byte tokenizer."""
+    tokenizer_path = tokenizer_path or cfg.tokenizer_path
     if tokenizer_path:
         from ftp1_jax.models.tokenizer import PaligemmaTokenizer
 
@@ -119,3 +121,29 @@ def tokenize_batch(batch: dict[str, np.ndarray], tokenizer) -> dict[str, np.ndar
 def numeric_only(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
     """Drop string / object arrays (domain names, sensors, prompts) that cannot enter a jitted step."""
     return {k: v for k, v in batch.items() if np.asarray(v).dtype.kind not in "USO"}
+
+
+class TokenizingIterator:
+    """Wrap a trainer batch iterator so every batch also carries ``tokenized_prompt(_mask)`` (host-side).
+
+    Passes ``get_state`` / ``set_state`` / ``domain_names`` / ``norm_stats`` through to the wrapped iterator.
+    """
+
+    def __init__(self, iterator, tokenizer):
+        self._it = iterator
+        self._tokenizer = tokenizer
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        return tokenize_batch(next(self._it), self._tokenizer)
+
+    def get_state(self):
+        return self._it.get_state()
+
+    def set_state(self, state) -> None:
+        self._it.set_state(state)
+
+    def __getattr__(self, name: str):
+        return getattr(self._it, name)

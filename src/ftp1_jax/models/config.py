@@ -55,6 +55,8 @@ class ModelConfig:
     action_horizon: int = 50
     max_token_len: int | None = None
     vocab_size: int = gemma.PALIGEMMA_VOCAB_SIZE
+    # PaliGemma's sentencepiece model (paligemma_tokenizer.model); None: the toy byte tokenizer (toy vocabularies).
+    tokenizer_path: str | None = None
     discrete_state_input: bool | None = None
     state_dim: int | None = None
     dtype: str = "bfloat16"

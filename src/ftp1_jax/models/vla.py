@@ -228,15 +228,23 @@ class VLA(nnx.Module):
         v_t = self.velocity_full(obs, x_t, time)
         return jnp.square(v_t - (noise - actions))
 
-    def compute_loss(
-        self, rng: jax.Array, obs: Observation, actions: jax.Array, *, train: bool = False
-    ) -> jax.Array:
-        """openpi's loss: draws noise and t from ``rng``; returns the per-step loss mean((v - u)², -1), [B, AH]."""
-        del train  # no augmentation or dropout in the model itself
+    def per_step_loss(self, rng: jax.Array, obs: Observation, actions: jax.Array) -> jax.Array:
+        """openpi's ``compute_loss``: noise and t drawn from ``rng``; per-step loss mean((v - u)², -1), [B, AH]."""
         _, noise_rng, time_rng = jax.random.split(rng, 3)
         noise = jax.random.normal(noise_rng, actions.shape)
         time = sample_flow_time(time_rng, actions.shape[:-2])
         return jnp.mean(self.flow_loss(obs, actions, noise, time), axis=-1)
+
+    def compute_loss(self, rng: jax.Array, batch: dict, *, train: bool = False) -> jax.Array:
+        """The training contract: FTP-1's masked loss of one trainer batch dict (see ``models/batch.py``).
+
+        rng: a key or raw uint32[2] key data. There is no augmentation or dropout in the model, so ``train`` only
+        documents the call site.
+        """
+        del train
+        from ftp1_jax.models.batch import batch_loss
+
+        return batch_loss(self, rng, batch)
 
     def masked_loss(
         self, rng: jax.Array, obs: Observation, actions: jax.Array, action_mask: jax.Array

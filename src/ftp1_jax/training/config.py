@@ -171,7 +171,9 @@ def _import_type(spec: str) -> type:
 def resolve_section_types(section_types: Mapping[str, type] | None = None) -> dict[str, type]:
     """The classes of the owner-typed sections: `section_types` entries win over `SECTION_TYPES`."""
     given = dict(section_types or {})
-    return {name: given[name] if name in given else _import_type(spec) for name, spec in SECTION_TYPES.items()}
+    return {
+        name: given[name] if name in given else _import_type(spec) for name, spec in SECTION_TYPES.items()
+    }
 
 
 def _schema_types(section_types: Mapping[str, type]) -> dict[str, Any]:
@@ -207,7 +209,9 @@ def _load_toml_chain(name: str, config_dir: pathlib.Path, seen: tuple[str, ...] 
         names = available_configs(config_dir)
         close = difflib.get_close_matches(name, names, n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"no training config named {name!r} in {config_dir} (have: {', '.join(names)}).{hint}")
+        raise ConfigError(
+            f"no training config named {name!r} in {config_dir} (have: {', '.join(names)}).{hint}"
+        )
     with path.open("rb") as f:
         try:
             raw = tomllib.load(f)
@@ -299,11 +303,13 @@ def _build_dataclass(cls: type, values: Mapping[str, Any], where: str) -> Any:
     unknown = [k for k in values if k not in fields]
     if unknown:
         raise _unknown_field(where, unknown[0], list(fields))
-    kwargs = {k: _coerce(v, fields[k], where + k) for k, v in values.items()}
     from_dict = getattr(cls, "from_dict", None)
-    if callable(from_dict):
-        return from_dict(kwargs)
-    return cls(**kwargs)
+    if callable(from_dict):  # the owner parses and validates its own values (e.g. variant tables)
+        try:
+            return from_dict(dict(values))
+        except (TypeError, ValueError, KeyError) as err:
+            raise ConfigError(f"{where.rstrip('.') or cls.__name__}: {err}") from err
+    return cls(**{k: _coerce(v, fields[k], where + k) for k, v in values.items()})
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -412,7 +418,9 @@ def get_config(
     raw = _load_toml_chain(name, config_dir)
     raw.setdefault("name", name)
     if raw["name"] != name:
-        raise ConfigError(f"{config_dir / (name + '.toml')}: sets name={raw['name']!r}; the name is the file stem")
+        raise ConfigError(
+            f"{config_dir / (name + '.toml')}: sets name={raw['name']!r}; the name is the file stem"
+        )
     resolved = resolve_section_types(section_types)
     schema = _schema_types(resolved)
     raw = _apply_overrides(raw, overrides or {}, schema)
@@ -426,7 +434,10 @@ def get_config(
 
 
 def parse_cli(
-    argv: Sequence[str], *, section_types: Mapping[str, type] | None = None, config_dir: pathlib.Path = CONFIG_DIR
+    argv: Sequence[str],
+    *,
+    section_types: Mapping[str, type] | None = None,
+    config_dir: pathlib.Path = CONFIG_DIR,
 ) -> TrainConfig:
     """`["--config=NAME", "--a.b=v", ...]` -> TrainConfig."""
     overrides = parse_overrides(argv)

@@ -1,0 +1,30 @@
+"""Train FTP-1: `python scripts/train.py --config=NAME [--field=value ...]` (dotted paths for nested fields).
+
+Examples:
+  python scripts/train.py --config=ftp1_toy --checkpoint_dir=/tmp/ftp1_toy
+  python scripts/train.py --config=ftp1_toy --checkpoint_dir=/tmp/ftp1_toy --num_train_steps=400 --resume=true
+Configs live in configs/train/*.toml; see docs/training.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from ftp1_jax.training import config as _config
+from ftp1_jax.training import train as _train
+
+
+def run(argv: list[str]) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(asctime)s %(name)s: %(message)s")
+    try:
+        config = _config.parse_cli(argv)
+        _train.main(config)
+    except (_config.ConfigError, _train.MissingPathError, FileExistsError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run(sys.argv[1:]))

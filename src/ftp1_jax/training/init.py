@@ -1,0 +1,97 @@
+"""Building the train state: abstract model, trainable mask, at-rest shardings, sharded creation."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jax.sharding import Mesh
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ftp1_jax.training import domain_step as _domain_step
+from ftp1_jax.training import optimizer as _optimizer
+from ftp1_jax.training import paths as _paths
+from ftp1_jax.training import sharding as _sharding
+from ftp1_jax.training import state as _state
+from ftp1_jax.training.config import TrainConfig
+
+ModelFactory = Callable[[nnx.Rngs], nnx.Module]
+
+
+def _split(model: nnx.Module) -> tuple[Any, dict[str, Any], Any]:
+    """(graphdef, params as a nested dict with string keys, the other state). nnx.List indices become
+    "0", "1", ... (nnx.merge maps them back), so params, specs and checkpoints share one tree structure."""
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    return graphdef, _paths.unflatten(_paths.flatten(nnx.to_pure_dict(params))), rest
+
+
+def abstract_params(factory: ModelFactory, seed: int) -> tuple[Any, dict[str, Any]]:
+    """(graphdef, nested dict of ShapeDtypeStruct) without allocating the model."""
+    graphdef, params, _ = _split(nnx.eval_shape(lambda: factory(nnx.Rngs(seed))))
+    return graphdef, params
+
+
+def trainable_mask(params: Mapping[str, Any], freeze: tuple[str, ...]) -> dict[str, Any]:
+    """Nested bools: False for parameters matched by a freeze pattern (each pattern must match something)."""
+    patterns = _paths.compile_patterns(freeze, "init.freeze")
+    _paths.check_patterns_used(_paths.flatten(params), patterns, "init.freeze")
+    return _paths.map_with_path(lambda p, _: not _paths.matches_any(p, patterns), params)
+
+
+def create_state(
+    factory: ModelFactory,
+    config: TrainConfig,
+    mesh: Mesh,
+    loss_fn: _domain_step.LossFn = _domain_step.default_loss,
+) -> tuple[_domain_step.StepSpec, _state.TrainState]:
+    """Create the model's parameters directly in their at-rest sharding and the optimizer/EMA state.
+    `loss_fn(model, rng, local_batch) -> scalar` is what each device differentiates."""
+    graphdef, abs_params, abs_rest = _split(nnx.eval_shape(lambda: factory(nnx.Rngs(config.seed))))
+    specs = _sharding.param_specs(abs_params, mesh, config.sharding)
+    trainable = trainable_mask(abs_params, config.init.freeze)
+    abs_trainable, _ = _state.split_trainable(abs_params, trainable)
+    schedule = _optimizer.make_schedule(config.schedule, config.num_train_steps)
+    decay = _optimizer.weight_decay_mask(abs_trainable, config.optimizer)
+    tx = _optimizer.adamw(config.optimizer, schedule, decay)
+
+    def init_params():
+        _, params, rest = _split(factory(nnx.Rngs(config.seed)))
+        return params, rest
+
+    with jax.set_mesh(mesh):
+        rest_sh = jax.tree.map(lambda _: NamedSharding(mesh, P()), abs_rest)
+        params, rest = jax.jit(init_params, out_shardings=(_sharding.named(mesh, specs), rest_sh))()
+    spec = _domain_step.StepSpec(
+        graphdef=graphdef,
+        rest=rest,
+        trainable=trainable,
+        specs=specs,
+        tx=tx,
+        schedule=schedule,
+        compute_dtype=jnp.dtype(config.sharding.compute_dtype),
+        ema_decay=config.optimizer.ema_decay,
+        loss_fn=loss_fn,
+    )
+    state = init_optimizer(spec, mesh, params, jax.random.key_data(jax.random.key(config.seed)))
+    return spec, state
+
+
+def init_optimizer(
+    spec: _domain_step.StepSpec, mesh: Mesh, params: dict[str, Any], rng: jax.Array
+) -> _state.TrainState:
+    """A step-0 TrainState around existing (sharded) params: fresh moments, EMA = params; created sharded."""
+
+    def make(params: dict[str, Any], rng: jax.Array) -> _state.TrainState:
+        trainable, _ = _state.split_trainable(params, spec.trainable)
+        ema = None if spec.ema_decay is None else jax.tree.map(jnp.copy, trainable)
+        return _state.TrainState(
+            step=jnp.zeros((), jnp.int32), params=params, opt_state=spec.tx.init(trainable), ema=ema, rng=rng
+        )
+
+    abstract = jax.eval_shape(make, params, rng)
+    return jax.jit(make, out_shardings=_domain_step.state_shardings(spec, mesh, abstract))(params, rng)

@@ -1,0 +1,257 @@
+"""The train loop: `main(config)` builds mesh, data, state; runs domain-parallel steps; logs; checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+import shutil
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+
+from ftp1_jax.training import checkpoints as _checkpoints
+from ftp1_jax.training import config as _config
+from ftp1_jax.training import data_iface as _data
+from ftp1_jax.training import domain_step as _domain_step
+from ftp1_jax.training import init as _init
+from ftp1_jax.training import metrics as _metrics
+from ftp1_jax.training import paths as _paths
+from ftp1_jax.training import sharding as _sharding
+from ftp1_jax.training import state as _state
+from ftp1_jax.training import weights as _weights
+
+log = logging.getLogger("ftp1_jax.training")
+
+DataFactory = Callable[[_data.BatchLayout], _data.BatchIterator]
+TOY_HINT = "To try the training stack without any data or weights: python scripts/train.py --config=ftp1_toy"
+
+
+class MissingPathError(FileNotFoundError):
+    """A config names data or weights that are not on disk."""
+
+
+def required_paths(config: _config.TrainConfig) -> dict[str, str]:
+    """{config field: path} of every file/folder the run needs: non-empty `init.*_checkpoint` fields and the
+    data section's `required_paths()` (or, lacking that, its non-empty `root`/`*_dir`/`*_path` fields)."""
+    out = {
+        f"init.{f}": getattr(config.init, f) for f in ("pi05_checkpoint", "t3_checkpoint", "ftp1_checkpoint")
+    }
+    data = config.data
+    if callable(getattr(data, "required_paths", None)):
+        out.update({f"data.{k}": v for k, v in data.required_paths().items()})
+    elif dataclasses.is_dataclass(data):
+        for f in dataclasses.fields(data):
+            value = getattr(data, f.name)
+            if isinstance(value, str) and (f.name == "root" or f.name.endswith(("_dir", "_path"))):
+                out[f"data.{f.name}"] = value
+    return {k: v for k, v in out.items() if v}
+
+
+def preflight(config: _config.TrainConfig) -> None:
+    """Fail at once, naming every missing path and how to get going."""
+    missing = {k: v for k, v in required_paths(config).items() if not pathlib.Path(v).exists()}
+    if missing:
+        lines = "\n".join(f"  --{k}={v}  (not found)" for k, v in missing.items())
+        raise MissingPathError(
+            f"config {config.name!r} needs files that are not here:\n{lines}\n"
+            "Point these fields at your copies on the command line (e.g. --init.pi05_checkpoint=PATH, "
+            "--data.root=PATH); docs/training.md says how to convert weights and fetch data.\n" + TOY_HINT
+        )
+
+
+def prepare_run_dir(config: _config.TrainConfig) -> pathlib.Path:
+    """Create the run dir; refuse to touch an existing run unless --resume or --overwrite."""
+    run_dir = config.run_dir
+    ckpt_dir = run_dir / "checkpoints"
+    if ckpt_dir.exists() and any(ckpt_dir.iterdir()):
+        if config.overwrite:
+            for name in ("checkpoints", "tensorboard", "export", "metrics.jsonl"):
+                target = run_dir / name
+                if target.is_dir():
+                    shutil.rmtree(target)
+                elif target.exists():
+                    target.unlink()
+        elif not config.resume:
+            raise FileExistsError(
+                f"{run_dir} already holds a run; pass --resume to continue it or --overwrite to start over"
+            )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def _section_method(config: _config.TrainConfig, section: str, method: str, argument: str) -> Callable:
+    fn = getattr(getattr(config, section), method, None)
+    if not callable(fn):
+        raise TypeError(
+            f"the {section} section ({type(getattr(config, section)).__name__}) has no {method}(); give one or "
+            f"pass {argument}= to ftp1_jax.training.train.main (docs/training.md, 'Plugging in')"
+        )
+    return fn
+
+
+def _default_model_factory(config: _config.TrainConfig) -> _init.ModelFactory:
+    return _section_method(config, "model", "create", "model_factory")
+
+
+def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
+    make = _section_method(config, "data", "make_train_iterator", "data_factory")
+    from ftp1_jax.models import batch as model_batch
+    from ftp1_jax.models.config import ModelConfig
+
+    if not isinstance(config.model, ModelConfig):
+        return make  # another model type brings batches it can read
+    # The model's host-side transform: prompts -> token ids (strings cannot enter the jitted step).
+    tokenizer = model_batch.make_tokenizer(config.model)
+    return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer)
+
+
+def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
+    sources = _weights.load_sources(config.init, config.model)
+    if not sources:
+        return state
+    taken, fresh = _weights.merge_pretrained(state.params, sources, config.init)
+    log.info("init: %d params from checkpoints, %d fresh", len(taken), len(fresh))
+    flat = _paths.flatten(state.params)
+    shardings = _paths.flatten(_sharding.named(mesh, spec.specs))
+    for path, value in taken.items():
+        flat[path] = jax.device_put(value, shardings[path])
+    return _init.init_optimizer(spec, mesh, _paths.unflatten(flat), state.rng)
+
+
+def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Split a host batch into numeric/bool arrays (sent to the devices) and the names of the others
+    (strings such as raw prompts), which stay on the host."""
+    numeric, host_only = {}, []
+    for key, value in host_batch.items():
+        arr = np.asarray(value)
+        if arr.dtype.kind in "biuf":
+            numeric[key] = arr
+        else:
+            host_only.append(key)
+    return numeric, sorted(host_only)
+
+
+def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
+    if state.ema is None:
+        return state.params
+    _, frozen = _state.split_trainable(state.params, spec.trainable)
+    return _state.join(state.ema, frozen)
+
+
+def main(
+    config: _config.TrainConfig,
+    *,
+    model_factory: _init.ModelFactory | None = None,
+    data_factory: DataFactory | None = None,
+    loss_fn: _domain_step.LossFn = _domain_step.default_loss,
+) -> dict[str, Any]:
+    """Train `config`. Returns {"run_dir", "final_step", "records" (the logged interval records)}.
+
+    model_factory(rngs) -> NNX model (default `config.model.create`); data_factory(BatchLayout) ->
+    BatchIterator (default `config.data.make_train_iterator`); loss_fn(model, rng, local_batch) -> scalar
+    (default `model.compute_loss(rng, batch, train=True)`)."""
+    preflight(config)
+    if config.sharding.distributed:
+        jax.distributed.initialize()
+    model_factory = model_factory or _default_model_factory(config)
+    data_factory = data_factory or _default_data_factory(config)
+    mesh = _sharding.make_mesh(config.sharding)
+    if config.batch_size % mesh.size:
+        raise ValueError(f"batch_size={config.batch_size} must be divisible by the device count {mesh.size}")
+    run_dir = prepare_run_dir(config)
+    layout = _data.BatchLayout(
+        num_devices=mesh.size,
+        num_local_devices=jax.local_device_count(),
+        local_batch_size=config.batch_size // mesh.size,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        seed=config.seed,
+    )
+    data_it = data_factory(layout)
+    names = getattr(data_it, "domain_names", None)
+    norm_stats = data_it.norm_stats() if callable(getattr(data_it, "norm_stats", None)) else {}
+    config_dict = _config.config_to_dict(config)
+    assets = {"config": config_dict, "norm_stats": norm_stats}
+
+    spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
+    ckpt = _checkpoints.Checkpointer(run_dir / "checkpoints", config.checkpoint)
+    if config.resume and ckpt.latest_step() is not None:
+        state, data_state, _ = ckpt.restore(state)
+        data_it.set_state(data_state)
+        log.info("resumed %s at step %d", run_dir, int(state.step))
+    else:
+        state = _load_initial_weights(config, spec, state, mesh)
+    start = int(state.step)
+    total = config.num_train_steps
+    log.info(
+        "params: %.1f%% of bytes unsharded", 100 * _sharding.unsharded_fraction(state.params, spec.specs)
+    )
+
+    logger = _metrics.MetricsLogger(run_dir, config.logging, start, total, config_dict)
+    batch_sharding = NamedSharding(mesh, _sharding.batch_spec())
+    step_fn = None
+    pending: tuple[int, dict[str, Any]] | None = None
+    records: list[dict[str, Any]] = []
+
+    def settle(done: int, metrics: dict[str, Any]) -> None:
+        host = jax.tree.map(np.asarray, metrics)
+        try:
+            _metrics.check_finite(done - 1, host["device_loss"], host["device_domain"], names)
+        except _metrics.NonFiniteLossError as err:
+            ckpt.wait()
+            last = ckpt.latest_step()
+            raise _metrics.NonFiniteLossError(
+                f"{err}; stopped. Last good checkpoint: {'none' if last is None else f'step {last}'} in {ckpt.directory}"
+            ) from None
+        logger.add(
+            host["loss"],
+            host["grad_norm"],
+            host["lr"],
+            host["device_loss"],
+            host["device_domain"],
+            names,
+            config.batch_size,
+        )
+
+    try:
+        for step in range(start, total):
+            host_batch = next(data_it)
+            _data.check_batch(host_batch, layout, step)
+            data_state = data_it.get_state()
+            numeric, host_only = _device_arrays(host_batch)
+            if step == start and host_only:
+                log.info(
+                    "batch keys kept on the host (not numeric, the model cannot read them): %s", host_only
+                )
+            batch = {k: jax.make_array_from_process_local_data(batch_sharding, v) for k, v in numeric.items()}
+            if step_fn is None:
+                step_fn = _domain_step.jit_train_step(spec, mesh, state, batch)
+            state, metrics = step_fn(state, batch)
+            if pending is not None:
+                settle(*pending)  # the previous step's metrics, while this one runs
+            pending = (step + 1, metrics)
+            done = step + 1
+            save = done % config.checkpoint.save_interval == 0 or done == total
+            if save or done % config.logging.log_interval == 0:
+                settle(*pending)
+                pending = None
+                if done % config.logging.log_interval == 0 or done == total:
+                    record = logger.flush(done)
+                    if record is not None:
+                        records.append(record)
+            if save:
+                ckpt.save(state, data_state, assets)
+        ckpt.wait()
+        if config.checkpoint.export_params:
+            path = _checkpoints.export_params(
+                run_dir / "export", _export_tree(spec, state), assets, int(state.step)
+            )
+            log.info("params export: %s", path)
+    finally:
+        logger.close()
+        ckpt.close()
+    return {"run_dir": run_dir, "final_step": int(state.step), "records": records}

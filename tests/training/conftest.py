@@ -1,0 +1,6 @@
+"""Make the toy model/data helper (ftp1_train_toy.py) importable from the tests in this folder."""
+
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
