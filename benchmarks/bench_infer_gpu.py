@@ -1,0 +1,167 @@
+"""``Policy.infer`` for the full-size ``ftp1_released`` architecture on the accelerator, in bfloat16.
+
+    python benchmarks/bench_infer_gpu.py [--calls 100] [--steps 10]       # on the GPU
+    python benchmarks/bench_infer_gpu.py --tiny --calls 20                # the same script on CPU, toy sizes
+
+Random weights: the model is built abstractly (``nnx.eval_shape``) and initialised by one jitted function that
+casts every floating parameter to bfloat16 on the device (no float32 copy of the 3B parameters survives on the
+host or device). Inputs, batch 1: two 224x224 uint8 cameras, a GelSight-Mini-like image sensor with 2 pads
+224x224x3 in areas 0 and 1, a 6-axis F/T (state) in area 15, a 20-token prompt padded to max_token_len; 10
+denoising steps. Prints the compile time, median / p90 / p99 of >= 20 infer calls (each returns numpy, so each
+includes the device sync), peak device memory (``jax.devices()[0].memory_stats()``) and the FLOP count from
+XLA's cost analysis (prefix + tactile pass once, plus ``steps`` action-expert passes). Last line: one JSON
+object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from bench_infer import bench_observation
+from bench_infer import synthetic_stats
+from bench_infer import time_policy
+
+
+def build_config(tiny: bool):
+    """ftp1_released (or ftp1_debug with --tiny) with the benchmark's sensors, in bfloat16."""
+    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.models.config import get_model_config
+
+    pad = (224, 224, 3) if not tiny else (16, 16, 3)
+    cfg = get_model_config("ftp1_debug" if tiny else "ftp1_released")
+    return cfg.replace(
+        tactile_sensors=(
+            TactileSensorConfig("GelSightMini", "image", pad),
+            TactileSensorConfig("ATI-Mini45", "state", (6,)),
+        ),
+        image_keys=("camera_ego_rgb_0", "right_wrist_camera_rgb_0"),
+        dtype="bfloat16",
+    )
+
+
+def init_bf16(cfg, seed: int = 0):
+    """The model with random bfloat16 parameters created directly on the default device by one jit."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    graphdef, _ = nnx.split(nnx.eval_shape(lambda: cfg.create(nnx.Rngs(seed))))
+
+    def init():
+        state = nnx.state(cfg.create(nnx.Rngs(seed)))
+        to_bf16 = lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+        return jax.tree.map(to_bf16, state)
+
+    state = jax.jit(init)()
+    jax.block_until_ready(state)
+    return nnx.merge(graphdef, state)
+
+
+def flop_count(policy, obs: dict) -> dict:
+    """XLA cost-analysis FLOPs of the prefix/tactile pass and of one action-expert step."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    gd, state = policy._graphdef, policy._state
+    observation, _ = policy.transform(obs)
+    h, d = policy.cfg.action_horizon, policy.cfg.action_dim
+
+    def fill(state, o):
+        return nnx.merge(gd, state).fill_cache(o)
+
+    def vel(state, o, cache, cached, x, t):
+        return nnx.merge(gd, state).velocity_cached(o, cache, cached, x, t)
+
+    def flops(compiled) -> float:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        return float((cost or {}).get("flops", float("nan")))
+
+    fill_c = jax.jit(fill).lower(state, observation).compile()
+    cache, cached = jax.eval_shape(fill, state, observation)
+    x = jax.ShapeDtypeStruct((1, h, d), jnp.float32)
+    t = jax.ShapeDtypeStruct((1,), jnp.float32)
+    vel_c = jax.jit(vel).lower(state, observation, cache, cached, x, t).compile()
+    f_fill, f_step = flops(fill_c), flops(vel_c)
+    return {
+        "prefix_tactile_gflop": f_fill / 1e9,
+        "action_step_gflop": f_step / 1e9,
+        "total_gflop": (f_fill + policy.num_steps * f_step) / 1e9,
+    }
+
+
+def _gib(n: int | None) -> float | None:
+    return None if n is None else n / 2**30
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tiny", action="store_true", help="toy sizes (ftp1_debug), to run the script on CPU")
+    p.add_argument("--calls", type=int, default=100)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--no-flops", action="store_true", help="skip the cost analysis (two extra compiles)")
+    a = p.parse_args(argv)
+    if a.calls < 20:
+        p.error("--calls must be >= 20")
+    if a.tiny:
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    from flax import nnx
+
+    from ftp1_jax.policies.policy import Policy
+
+    dev = jax.devices()[0]
+    cfg = build_config(a.tiny)
+    t0 = time.perf_counter()
+    model = init_bf16(cfg)
+    init_s = time.perf_counter() - t0
+    params = nnx.state(model, nnx.Param)
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+    param_bytes = sum(x.nbytes for x in jax.tree.leaves(params))
+    mem0 = dev.memory_stats() or {}
+    policy = Policy(model, synthetic_stats(cfg), domain="bench", num_steps=a.steps)
+    del model, params
+    obs = bench_observation(cfg, camera_size=224)
+    res = time_policy(policy, obs, a.calls, a.warmup)
+    mem = dev.memory_stats() or {}
+    res |= {
+        "arch": "ftp1_debug (tiny)" if a.tiny else "ftp1_released",
+        "device": f"{dev.platform}:{dev.device_kind}",
+        "dtype": "bfloat16",
+        "num_steps": a.steps,
+        "batch": 1,
+        "init_s": init_s,
+        "params": n_params,
+        "param_gib": param_bytes / 2**30,
+        "bytes_in_use_after_init_gib": _gib(mem0.get("bytes_in_use")),
+        "peak_after_init_gib": _gib(mem0.get("peak_bytes_in_use")),
+        "peak_gib": _gib(mem.get("peak_bytes_in_use")),
+    }
+    if not a.no_flops:
+        res |= flop_count(policy, obs)
+    r = res["infer"]
+    print(
+        f"{res['arch']} bf16 on {res['device']}: {n_params / 1e9:.2f} B params ({res['param_gib']:.2f} GiB); "
+        f"init {init_s:.1f} s; compile {res['compile_ms'] / 1e3:.1f} s; infer median {r['median_ms']:.1f} ms, "
+        f"p90 {r['p90_ms']:.1f}, p99 {r['p99_ms']:.1f} over {a.calls} calls (model {res['model_median_ms']:.1f} ms, "
+        f"host {res['transform_median_ms']:.1f} ms); peak memory {res['peak_gib']} GiB (after init "
+        f"{res['peak_after_init_gib']} GiB); finite actions: {res['finite']}"
+        + ("" if a.no_flops else f"; {res['total_gflop']:.0f} GFLOP per call")
+    )
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,738 @@
+"""The trained FTP-1 policy: raw robot observation -> transforms -> sampled chunk -> robot actions.
+
+``create_trained_policy(config, checkpoint_dir, domain=...)`` (or ``create_trained_policy(checkpoint_dir,
+domain=...)``) loads a checkpoint and returns a ``Policy`` whose ``infer(obs)`` does, for one example:
+
+1. drop the robot's ``ignored_keys``; validate against ``input_spec`` (the server does the same);
+2. cameras -> the training pipeline's size; state (robot layout) -> unified 120-D -> normalised with the
+   domain's stats; tactile groups -> encoder shape -> normalised; prompt -> formatted -> tokenised (or
+   ``tokenized_prompt`` / ``tokenized_prompt_mask`` given directly);
+3. one jitted ``VLA.sample_actions`` per input signature (prefix + tactile KV cache filled once, the action
+   expert per Euler step), model state passed as an argument, optional fixed ``noise``;
+4. unnormalise the chunk, map it to the robot layout (relative dims + current state) and return numpy
+   ``{"actions": (H, A) float32, "policy_timing": {...}}``.
+
+Checkpoint layouts read (``resolve_checkpoint``):
+
+- policy format (``convert_ftp1_checkpoint``): ``DIR/params/`` + ``DIR/assets/{model_config.json,
+  normalization/<domain>/independent_norm_stats_*.json, normalization/share_norm_stats_*.json,
+  train_config.json, tactile_input_config_file.json}``;
+- a training params export ``<run>/export/{params, assets/config.json, assets/norm_stats.json, export.json}``;
+- a training step ``<run>/checkpoints/<step>/{params, ema, assets}`` (EMA values replace the trained params);
+- a run directory ``<run>/`` (its export, else its newest step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import pathlib
+import time
+from collections.abc import Mapping
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.data import normalize as norm_lib
+from ftp1_jax.data.errors import DataError
+from ftp1_jax.models.config import ModelConfig
+from ftp1_jax.models.config import TactileSensorConfig
+from ftp1_jax.models.loading import model_from_params
+from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.observation import TactileGroup
+from ftp1_jax.policies import robots as robots_lib
+from ftp1_jax.policies import transforms as T
+from ftp1_jax.policies.base import ArraySpec
+from ftp1_jax.policies.base import PolicyInputSpec
+from ftp1_jax.policies.base import StringSpec
+from ftp1_jax.policies.base import flatten_observation
+from ftp1_jax.policies.base import validate_observation
+from ftp1_jax.shared import params_io
+
+logger = logging.getLogger(__name__)
+
+TOKENIZER_FILES = ("tokenizer.model", "paligemma_tokenizer.model")
+TACTILE_CONFIG_FILES = ("tactile_input_config_file.json", "tactile_input_config.json")
+FLOAT_DTYPES = ("float32", "float64")
+INT_DTYPES = ("int32", "int64")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory is missing something the policy needs; the message names the path."""
+
+
+# ---------------------------------------------------------------------------------------------------------
+# checkpoints
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointAssets:
+    """What the policy reads from a checkpoint (see the module docstring for the layouts).
+
+    Attributes:
+      root: the resolved directory holding ``params/``.
+      kind: ``policy`` | ``export`` | ``train_step``.
+      config: the model config saved with the checkpoint.
+      norm_stats: {domain: [per-domain NormStats, shared NormStats]}.
+      tactile_config: {domain: {group name: {"shape", "function_areas", "sensor", "type"}}} (may be empty).
+      data: data settings used by the transforms: ``image_size`` (h, w), ``use_domain_condition``.
+      tokenizer_path: a sentencepiece model found in the assets, or None.
+    """
+
+    root: pathlib.Path
+    kind: str
+    config: ModelConfig
+    norm_stats: dict[str, list[norm_lib.NormStats]]
+    tactile_config: dict[str, dict[str, Any]]
+    data: dict[str, Any]
+    tokenizer_path: pathlib.Path | None
+
+    @property
+    def domains(self) -> list[str]:
+        """The normalisation domains the checkpoint has stats for, sorted."""
+        return sorted(self.norm_stats)
+
+    def stats_for(self, domain: str | None) -> tuple[str, list[norm_lib.NormStats]]:
+        """(domain, its stats); ``None`` picks the only domain. Unknown domains list the known ones."""
+        if domain is None:
+            if len(self.norm_stats) != 1:
+                raise CheckpointError(
+                    f"{self.root}: pass domain=...; the checkpoint has norm stats for {self.domains}"
+                )
+            domain = self.domains[0]
+        if domain not in self.norm_stats:
+            where = self.root / "assets" / ("normalization" if self.kind == "policy" else "norm_stats.json")
+            raise CheckpointError(
+                f"unknown domain {domain!r}: {where} has norm stats for the domains {self.domains}"
+            )
+        return domain, self.norm_stats[domain]
+
+    def load_params(self) -> dict:
+        """The parameter tree (nested dict of numpy arrays); EMA values replace trained ones in a step."""
+        params = _read_params(self.root / "params")
+        if self.kind == "train_step" and (self.root / "ema").is_dir():
+            flat = params_io.flatten(params)
+            flat.update(params_io.flatten(_read_params(self.root / "ema")))
+            params = params_io.unflatten(flat)
+        return params
+
+
+def _read_params(path: pathlib.Path) -> dict:
+    if not path.is_dir():
+        raise CheckpointError(f"no parameter checkpoint at {path}")
+    tree = params_io.read_orbax_tree(path)
+    if set(tree) == {"params"}:  # the policy layout wraps the tree in one item
+        tree = tree["params"]
+    return params_io.unflatten(params_io.strip_value_level(params_io.flatten(tree)))
+
+
+def _read_json(path: pathlib.Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"cannot read {path}: {err}") from err
+
+
+def _policy_norm_stats(
+    assets: pathlib.Path, train_cfg: Mapping[str, Any]
+) -> dict[str, list[norm_lib.NormStats]]:
+    """Stats of every domain folder in ``assets/normalization`` (file names from train_config.json, else the
+    single ``independent_norm_stats_*.json`` of each folder)."""
+    norm_dir = assets / "normalization"
+    if not norm_dir.is_dir():
+        if (assets / "norm_stats.json").is_file():
+            return _export_norm_stats(assets / "norm_stats.json")
+        raise CheckpointError(f"no normalisation stats: {norm_dir} is missing")
+    out: dict[str, list[norm_lib.NormStats]] = {}
+    for sub in sorted(p for p in norm_dir.iterdir() if p.is_dir()):
+        if "norm_type" in train_cfg:
+            ind, share = norm_lib.stats_file_names(
+                train_cfg.get("independent_norm_mode", "all"),
+                bool(train_cfg.get("norm_time_dim", False)),
+                train_cfg["norm_type"],
+            )
+        else:
+            found = sorted(sub.glob("independent_norm_stats_*.json"))
+            if len(found) != 1:
+                if not found:
+                    continue
+                raise CheckpointError(
+                    f"{sub}: several stats files {[p.name for p in found]} and no train_config.json naming one"
+                )
+            ind = found[0].name
+            share = ind.replace("independent_norm_stats_", "share_norm_stats_")
+        if not (sub / ind).is_file():
+            continue
+        shared = norm_dir / share
+        try:
+            first = norm_lib.NormStats.load(sub / ind)
+            second = (
+                norm_lib.NormStats.load(shared)
+                if shared.is_file()
+                else norm_lib.NormStats.empty(first.norm_type, first.norm_time_dim)
+            )
+        except DataError as err:
+            raise CheckpointError(str(err)) from err
+        out[sub.name] = [first, second]
+    if not out:
+        raise CheckpointError(f"{norm_dir} holds no <domain>/independent_norm_stats_*.json")
+    return out
+
+
+def _export_norm_stats(path: pathlib.Path) -> dict[str, list[norm_lib.NormStats]]:
+    """The training export's ``assets/norm_stats.json``: ``{domain: [per-domain JSON, shared JSON]}``."""
+    return _export_norm_stats_from(_read_json(path), path)
+
+
+def _tactile_config(assets: pathlib.Path) -> dict[str, dict[str, Any]]:
+    for name in TACTILE_CONFIG_FILES:
+        if (assets / name).is_file():
+            return dict(_read_json(assets / name))
+    return {}
+
+
+def _tokenizer_in(assets: pathlib.Path) -> pathlib.Path | None:
+    return next((assets / n for n in TOKENIZER_FILES if (assets / n).is_file()), None)
+
+
+def _data_settings(data: Mapping[str, Any], cfg: ModelConfig) -> dict[str, Any]:
+    size = data.get("image_size") or (cfg.image_size, cfg.image_size)
+    size = (int(size), int(size)) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    return {"image_size": size, "use_domain_condition": bool(data.get("use_domain_condition", False))}
+
+
+def _latest_step(ckpt_dir: pathlib.Path) -> pathlib.Path | None:
+    steps = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit()] if ckpt_dir.is_dir() else []
+    return max(steps, key=lambda p: int(p.name)) if steps else None
+
+
+def resolve_checkpoint(checkpoint_dir: str | os.PathLike) -> CheckpointAssets:
+    """Find the layout of ``checkpoint_dir`` and read its config, norm stats and tactile config."""
+    root = pathlib.Path(checkpoint_dir)
+    if not root.is_dir():
+        raise CheckpointError(f"checkpoint directory {root} does not exist")
+    assets = root / "assets"
+    if (assets / "model_config.json").is_file():
+        cfg = _model_config(_read_json(assets / "model_config.json"), assets / "model_config.json")
+        train_cfg = (
+            _read_json(assets / "train_config.json") if (assets / "train_config.json").is_file() else {}
+        )
+        data = dict(train_cfg.get("data", train_cfg)) if isinstance(train_cfg, Mapping) else {}
+        return CheckpointAssets(
+            root,
+            "policy",
+            cfg,
+            _policy_norm_stats(assets, train_cfg),
+            _tactile_config(assets),
+            _data_settings(data, cfg),
+            _tokenizer_in(assets),
+        )
+    if (root / "export.json").is_file() or (assets / "metadata").is_file():
+        kind = "export" if (root / "export.json").is_file() else "train_step"
+        if kind == "export":
+            config = _read_json(assets / "config.json")
+            stats = _export_norm_stats(assets / "norm_stats.json")
+        else:
+            meta = _read_json(assets / "metadata")
+            config = meta.get("config", {})
+            stats = _export_norm_stats_from(meta.get("norm_stats", {}), assets / "metadata")
+        if "model" not in config:
+            raise CheckpointError(f"{assets}: the saved training config has no 'model' section")
+        cfg = _model_config(config["model"], assets)
+        data = config.get("data", {}) if isinstance(config.get("data"), Mapping) else {}
+        return CheckpointAssets(
+            root, kind, cfg, stats, _tactile_config(assets), _data_settings(data, cfg), _tokenizer_in(assets)
+        )
+    if (root / "export" / "export.json").is_file():
+        return resolve_checkpoint(root / "export")
+    step = _latest_step(root / "checkpoints")
+    if step is not None:
+        return resolve_checkpoint(step)
+    raise CheckpointError(
+        f"{root} is not a checkpoint: expected assets/model_config.json (policy format, e.g. "
+        "convert_ftp1_checkpoint), export.json (training export), assets/metadata (training step), or a run "
+        "directory with export/ or checkpoints/<step>/"
+    )
+
+
+def _export_norm_stats_from(raw: Any, where: pathlib.Path) -> dict[str, list[norm_lib.NormStats]]:
+    if not isinstance(raw, Mapping):
+        raise CheckpointError(
+            f"{where}: expected {{domain: [stats, shared stats]}}, found {type(raw).__name__}"
+        )
+    out = {}
+    for domain, files in raw.items():
+        files = files if isinstance(files, list) else [files]
+        try:
+            out[str(domain)] = [norm_lib.NormStats.from_json(f, source=f"{where}[{domain}]") for f in files]
+        except DataError as err:
+            raise CheckpointError(str(err)) from err
+    if not out:
+        raise CheckpointError(f"{where} holds no norm stats (was the run trained with normalize=False?)")
+    return out
+
+
+def _model_config(d: Mapping[str, Any], where: pathlib.Path) -> ModelConfig:
+    try:
+        return ModelConfig.from_dict(dict(d))
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{where}: not a model config ({err})") from err
+
+
+def load_checkpoint_config(checkpoint_dir: str | os.PathLike) -> ModelConfig:
+    """The ModelConfig saved with a checkpoint (``assets/model_config.json`` or the training config's model)."""
+    return resolve_checkpoint(checkpoint_dir).config
+
+
+# ---------------------------------------------------------------------------------------------------------
+# tactile groups
+
+
+@dataclasses.dataclass(frozen=True)
+class _Group:
+    """A tactile group resolved against the model: its encoder and default areas."""
+
+    name: str
+    encoder: TactileSensorConfig
+    areas: tuple[int, ...]
+    required: bool
+
+
+def find_encoder(
+    cfg: ModelConfig,
+    sensor: str,
+    ttype: str | None = None,
+    shape: Sequence[int] | None = None,
+    *,
+    where: str = "",
+) -> TactileSensorConfig:
+    """The model's tactile encoder for ``sensor`` (and ``ttype``; ``shape`` breaks ties between encoders)."""
+    found = [s for s in cfg.tactile_sensors if s.sensor == sensor and (ttype is None or s.type == ttype)]
+    if not found:
+        raise ValueError(
+            f"{where}: the model has no tactile encoder for sensor {sensor!r}"
+            + (f" of type {ttype!r}" if ttype else "")
+            + f"; its encoders: {[s.key for s in cfg.tactile_sensors]}"
+        )
+    if len(found) > 1 and shape is not None:
+        exact = [s for s in found if tuple(s.shape) == tuple(shape)]
+        found = exact or found
+    if len(found) > 1:
+        raise ValueError(
+            f"{where}: sensor {sensor!r} matches several encoders {[s.key for s in found]}; send areas of one "
+            "of their shapes"
+        )
+    return found[0]
+
+
+def _resolve_groups(
+    cfg: ModelConfig, layout: robots_lib.RobotLayout, tactile_config: Mapping[str, Any], domain: str
+) -> tuple[_Group, ...] | None:
+    """The groups the policy accepts, or None (any group: no layout groups and no tactile config)."""
+    if not cfg.has_tactile:
+        return ()
+    if layout.tactile is not None:
+        groups = []
+        for g in layout.tactile:
+            try:
+                enc = find_encoder(cfg, g.sensor, g.type, where=f"robot {layout.name!r} group {g.name!r}")
+            except ValueError:
+                if g.required:
+                    raise
+                continue  # an optional group the checkpoint cannot encode is not offered
+            groups.append(_Group(g.name, enc, g.areas, g.required))
+        return tuple(groups)
+    entries = tactile_config.get(domain)
+    if not entries:
+        return None
+    groups = []
+    for name, e in entries.items():
+        where = f"tactile config of domain {domain!r}, group {name!r}"
+        shape = tuple(e.get("shape", ()))[2:]
+        enc = find_encoder(cfg, e["sensor"], e.get("type"), shape or None, where=where)
+        offset = 24 if name.startswith("left") else 0
+        areas = tuple(int(a) + offset for a in e["function_areas"])
+        groups.append(_Group(name, enc, areas, False))  # a missing group leaves its slots empty
+    return tuple(groups)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the policy
+
+
+def _signature(tree: Any) -> tuple:
+    leaves, treedef = jax.tree.flatten(tree)
+    return (str(treedef), tuple((tuple(np.shape(x)), np.asarray(x).dtype.str) for x in leaves))
+
+
+class Policy:
+    """A trained VLA behind the ``BasePolicy`` interface (module docstring). Build with ``create_trained_policy``
+    or directly from a model and its domain's stats (tests, benchmarks)."""
+
+    def __init__(
+        self,
+        model: nnx.Module,
+        norm_stats: Sequence[norm_lib.NormStats],
+        *,
+        domain: str,
+        robot: str | robots_lib.RobotLayout | Mapping[str, Any] | None = None,
+        tokenizer: Any = None,
+        num_steps: int = 10,
+        default_prompt: str | None = None,
+        seed: int = 0,
+        image_size: tuple[int, int] | None = None,
+        use_domain_condition: bool = False,
+        tactile_config: Mapping[str, Any] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+    ):
+        cfg: ModelConfig = model.cfg
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, found {num_steps}")
+        self.cfg = cfg
+        self.layout = robots_lib.get_robot_layout(robot)
+        self.domain = domain
+        self.norm_stats = list(norm_stats)
+        self.num_steps = int(num_steps)
+        self.default_prompt = default_prompt
+        self.use_domain_condition = bool(use_domain_condition)
+        self.camera_size = tuple(image_size or (cfg.image_size, cfg.image_size))
+        self._tokenizer = tokenizer
+        self._graphdef, self._state = nnx.split(model)
+        self._rng = jax.random.key(seed)
+        self._groups = _resolve_groups(cfg, self.layout, tactile_config or {}, domain)
+        cams = self.layout.cameras
+        if cams is None:
+            cams = tuple((k[:-2] if k.endswith("_0") else k, k) for k in cfg.image_keys)
+        unknown = [m for _, m in cams if m not in cfg.image_keys]
+        if unknown:
+            raise ValueError(
+                f"robot {self.layout.name!r}: cameras map to {unknown}, which are not model image keys "
+                f"{list(cfg.image_keys)}"
+            )
+        self._cameras = cams
+        self._compiled: dict[tuple, Any] = {}
+        self.trace_count = 0  # how often the sample function was traced (one per new input signature)
+        self._noise_fn = jax.jit(
+            lambda key: jax.random.normal(key, (1, cfg.action_horizon, cfg.action_dim), jnp.float32)
+        )
+        self._sample_fn = jax.jit(self._sample)
+        self._input_spec = self._make_input_spec()
+        self._metadata = self._make_metadata(metadata or {})
+
+    # --- BasePolicy -----------------------------------------------------------------------------------------
+    @property
+    def input_spec(self) -> PolicyInputSpec:
+        """The observation ``infer`` accepts (see ``docs/policy.md``)."""
+        return self._input_spec
+
+    @property
+    def metadata(self) -> dict:
+        """Facts sent to clients: action_dim, action_horizon, tactile_sensors, image_keys, needs_images, domain..."""
+        return dict(self._metadata)
+
+    @property
+    def action_dim(self) -> int:
+        """Width of the returned actions (the robot's action vector)."""
+        return self.layout.action_dim
+
+    @property
+    def action_horizon(self) -> int:
+        return self.cfg.action_horizon
+
+    @property
+    def tactile_sensors(self) -> list[str]:
+        """Sensor names the checkpoint has encoders for."""
+        return sorted({s.sensor for s in self.cfg.tactile_sensors})
+
+    @property
+    def needs_images(self) -> bool:
+        return bool(self.cfg.image_keys)
+
+    def _make_input_spec(self) -> PolicyInputSpec:
+        fields: dict[str, Any] = {}
+        for name, _ in self._cameras:
+            fields[f"images/{name}"] = ArraySpec((None, None, 3), ("uint8",))
+        fields["state"] = ArraySpec((self.layout.state_dim,), FLOAT_DTYPES)
+        fields["prompt"] = StringSpec(required=False, label="prompt")
+        fields["tokenized_prompt"] = ArraySpec((self.cfg.token_len,), INT_DTYPES, required=False)
+        fields["tokenized_prompt_mask"] = ArraySpec((self.cfg.token_len,), ("bool",), required=False)
+        fields["noise"] = ArraySpec(
+            (self.cfg.action_horizon, self.cfg.action_dim), FLOAT_DTYPES, required=False
+        )
+        for g in self._groups or ():
+            n, enc = len(g.areas), g.encoder
+            shape = (n, None, None, 3) if enc.type == "image" and len(enc.shape) == 3 else (n, *enc.shape)
+            if enc.type == "image" and len(enc.shape) == 2:
+                shape = (n, None, None)
+            dtypes = ("uint8", *FLOAT_DTYPES) if enc.type == "image" else (*FLOAT_DTYPES, "bool", *INT_DTYPES)
+            fields[f"tactile/{g.name}"] = ArraySpec(shape, dtypes, required=g.required)
+            fields[f"tactile_area/{g.name}"] = ArraySpec((n,), INT_DTYPES, required=False)
+            fields[f"tactile_sensor/{g.name}"] = StringSpec(frozenset({enc.sensor}), "sensor", required=False)
+            fields[f"tactile_type/{g.name}"] = StringSpec(
+                frozenset({enc.type}), "tactile type", required=False
+            )
+        return PolicyInputSpec(fields=fields, allow_extra=self._groups is None)
+
+    def _make_metadata(self, extra: Mapping[str, Any]) -> dict:
+        groups = None if self._groups is None else {g.name: g.encoder.key for g in self._groups}
+        return {
+            "policy": "ftp1_jax.policies.policy.Policy",
+            "model_variant": self.cfg.variant,
+            "action_dim": self.action_dim,
+            "action_horizon": self.cfg.action_horizon,
+            "unified_action_dim": self.cfg.action_dim,
+            "state_dim": self.layout.state_dim,
+            "robot": self.layout.name,
+            "domain": self.domain,
+            "image_keys": [name for name, _ in self._cameras],
+            "model_image_keys": list(self.cfg.image_keys),
+            "needs_images": self.needs_images,
+            "tactile_sensors": self.tactile_sensors,
+            "tactile_encoders": [s.key for s in self.cfg.tactile_sensors],
+            "tactile_groups": groups,
+            "num_steps": self.num_steps,
+            "token_len": self.cfg.token_len,
+            "has_tokenizer": self._tokenizer is not None,
+            **dict(extra),
+        }
+
+    # --- transforms -----------------------------------------------------------------------------------------
+    def _prompt_tokens(
+        self, flat: Mapping[str, Any], norm_state: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if "tokenized_prompt" in flat or "tokenized_prompt_mask" in flat:
+            if "tokenized_prompt" not in flat or "tokenized_prompt_mask" not in flat:
+                raise ValueError(
+                    "observation: 'tokenized_prompt' and 'tokenized_prompt_mask' must be given together "
+                    f"(found only {'tokenized_prompt' if 'tokenized_prompt' in flat else 'tokenized_prompt_mask'})"
+                )
+            return np.asarray(flat["tokenized_prompt"], np.int32), np.asarray(
+                flat["tokenized_prompt_mask"], bool
+            )
+        text = flat.get("prompt", self.default_prompt)
+        if text is None:
+            raise ValueError(
+                "observation: expected 'prompt' (or 'tokenized_prompt' + 'tokenized_prompt_mask'); found neither, "
+                "and the policy has no default_prompt"
+            )
+        if isinstance(text, np.ndarray):
+            text = str(text.reshape(-1)[0]) if text.size else ""
+        if self._tokenizer is None:
+            raise ValueError(
+                "observation key 'prompt': this policy has no tokenizer (pass tokenizer_path= to "
+                "create_trained_policy, or put tokenizer.model in the checkpoint's assets/); send "
+                "'tokenized_prompt' and 'tokenized_prompt_mask' instead"
+            )
+        prompt = T.format_prompt(text, domain=self.domain, use_domain_condition=self.use_domain_condition)
+        state = norm_state.reshape(-1) if self.cfg.use_discrete_state else None
+        ids, mask = self._tokenizer.tokenize(prompt, state)
+        return np.asarray(ids, np.int32), np.asarray(mask, bool)
+
+    def _tactile(self, flat: Mapping[str, Any]) -> dict[str, TactileGroup]:
+        names = sorted({k.split("/", 1)[1] for k in flat if k.startswith("tactile/")})
+        resolved = {g.name: g for g in self._groups or ()}
+        out = {}
+        for name in names:
+            where = f"observation key 'tactile/{name}'"
+            values = np.asarray(flat[f"tactile/{name}"])
+            sensor = flat.get(f"tactile_sensor/{name}")
+            sensor = None if sensor is None else str(np.asarray(sensor).reshape(-1)[0])
+            ttype = flat.get(f"tactile_type/{name}")
+            ttype = None if ttype is None else str(np.asarray(ttype).reshape(-1)[0])
+            if name in resolved:
+                enc, default_areas = resolved[name].encoder, resolved[name].areas
+            else:
+                if sensor is None:
+                    raise ValueError(
+                        f"{where}: 'tactile_sensor/{name}' is required for a group the policy does not know"
+                    )
+                shape = values.shape[1:]
+                enc = find_encoder(self.cfg, sensor, ttype, shape if ttype != "image" else None, where=where)
+                default_areas = None
+            if ttype is not None and ttype != enc.type:
+                raise ValueError(
+                    f"{where}: tactile_type {ttype!r} does not match the encoder {enc.key} ({enc.type})"
+                )
+            areas = flat.get(f"tactile_area/{name}", default_areas)
+            areas = None if areas is None else np.asarray(areas).reshape(-1)
+            if areas is None or areas.size == 0 or areas.dtype.kind not in "iu":
+                raise ValueError(
+                    f"{where}: 'tactile_area/{name}' (function-area slots, one per area) is required"
+                )
+            if values.ndim < 1 or values.shape[0] != areas.size:
+                raise ValueError(
+                    f"{where}: expected {areas.size} areas (one per slot {areas.tolist()}) on axis 0, found shape {values.shape}"
+                )
+            if areas.min() < 0 or areas.max() >= 48:
+                raise ValueError(
+                    f"observation key 'tactile_area/{name}': slots must be in 0..47, found {areas.tolist()}"
+                )
+            if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+                raise ValueError(f"{where}: non-finite values")
+            v = T.prepare_tactile(values, enc, where)
+            try:
+                v = T.normalize_tactile(v, enc.key, self.norm_stats)
+            except DataError as err:
+                raise ValueError(f"{where}: {err}") from err
+            out[name] = TactileGroup(enc.key, v[None], areas.astype(np.int32)[None], np.ones((1,), bool))
+        return out
+
+    def transform(self, obs: Mapping[str, Any]) -> tuple[Observation, np.ndarray]:
+        """Validated raw observation -> (batched numpy ``Observation`` (B = 1), current unified state (120,))."""
+        flat = flatten_observation(obs)
+        state = np.asarray(flat["state"], np.float64)
+        if not np.all(np.isfinite(state)):
+            raise ValueError(
+                f"observation key 'state': non-finite values at {np.flatnonzero(~np.isfinite(state)).tolist()}"
+            )
+        unified_state = robots_lib.state_to_unified(state, self.layout)
+        norm_state = T.normalize_state(unified_state[None], self.norm_stats)  # (T=1, 120)
+        images, masks = {}, {}
+        for name, key in self._cameras:
+            images[key] = T.resize_camera(
+                flat[f"images/{name}"], self.camera_size, f"observation key 'images/{name}'"
+            )[None]
+            masks[key] = np.ones((1,), bool)
+        for key in self.cfg.image_keys:
+            if key not in images:  # a model camera this robot does not have: black and masked out
+                images[key] = np.zeros((1, *self.camera_size, 3), np.uint8)
+                masks[key] = np.zeros((1,), bool)
+        ids, mask = self._prompt_tokens(flat, norm_state)
+        observation = Observation(
+            images=images,
+            image_masks=masks,
+            state=norm_state[None],
+            tokenized_prompt=ids[None],
+            tokenized_prompt_mask=mask[None],
+            tactile=self._tactile(flat),
+        )
+        return observation, unified_state
+
+    # --- sampling -------------------------------------------------------------------------------------------
+    def _sample(self, state: nnx.State, obs: Observation, noise: jax.Array) -> jax.Array:
+        self.trace_count += 1
+        model = nnx.merge(self._graphdef, state)
+        return model.sample_actions(jax.random.key(0), obs, num_steps=self.num_steps, noise=noise)
+
+    def _compiled_for(self, obs: Observation, noise: np.ndarray) -> tuple[Any, float]:
+        sig = _signature((obs, noise))
+        fn = self._compiled.get(sig)
+        if fn is not None:
+            return fn, 0.0
+        t0 = time.perf_counter()
+        fn = self._sample_fn.lower(self._state, obs, noise).compile()
+        self._compiled[sig] = fn
+        ms = (time.perf_counter() - t0) * 1e3
+        logger.info("compiled the sample function for a new input signature in %.0f ms", ms)
+        return fn, ms
+
+    @property
+    def num_compiled(self) -> int:
+        """Number of input signatures compiled so far."""
+        return len(self._compiled)
+
+    def infer(self, obs: dict, *, noise: np.ndarray | None = None) -> dict:
+        """One raw observation (no batch axis) -> ``{"actions": (H, A) float32, "policy_timing": {...}}``.
+
+        ``noise`` (H, 120) (or the observation key ``noise``) fixes the sampler's initial noise; otherwise it
+        is drawn from the policy's key (``seed``), split once per call.
+        """
+        t0 = time.perf_counter()
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"infer: expected an observation dict, found {type(obs).__name__}")
+        obs = {k: v for k, v in obs.items() if k not in self.layout.ignored_keys}
+        validate_observation(obs, self._input_spec)
+        flat = flatten_observation(obs)
+        noise = flat.get("noise") if noise is None else noise
+        observation, unified_state = self.transform(obs)
+        h, d = self.cfg.action_horizon, self.cfg.action_dim
+        if noise is None:
+            self._rng, key = jax.random.split(self._rng)
+            noise = np.asarray(self._noise_fn(key))
+        else:
+            noise = np.asarray(noise, np.float32)
+            if noise.shape not in ((h, d), (1, h, d)):
+                raise ValueError(f"infer: noise must have shape ({h}, {d}), found {noise.shape}")
+            noise = noise.reshape(1, h, d)
+        t1 = time.perf_counter()
+        fn, compile_ms = self._compiled_for(observation, noise)
+        t2 = time.perf_counter()
+        normed = np.asarray(fn(self._state, observation, noise))[0]
+        t3 = time.perf_counter()
+        actions = T.unnormalize_actions(normed, self.norm_stats)
+        robot_actions = robots_lib.unified_to_actions(actions, unified_state, self.layout)
+        t4 = time.perf_counter()
+        return {
+            "actions": robot_actions.astype(np.float32),
+            "policy_timing": {
+                "infer_ms": (t4 - t0) * 1e3,
+                "transform_ms": (t1 - t0 + t4 - t3) * 1e3,
+                "model_ms": (t3 - t2) * 1e3,
+                "compile_ms": compile_ms,
+            },
+        }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# construction
+
+
+def create_trained_policy(
+    config: ModelConfig | str | os.PathLike,
+    checkpoint_dir: str | os.PathLike | None = None,
+    *,
+    domain: str | None = None,
+    tokenizer_path: str | os.PathLike | None = None,
+    num_steps: int = 10,
+    dtype: str | None = None,
+    robot: str | robots_lib.RobotLayout | Mapping[str, Any] | None = None,
+    default_prompt: str | None = None,
+    seed: int = 0,
+) -> Policy:
+    """Load a checkpoint (any layout of ``resolve_checkpoint``) into a ``Policy``.
+
+    ``create_trained_policy(config, dir, domain=D)`` uses ``config`` (e.g. ``load_checkpoint_config(dir)``);
+    ``create_trained_policy(dir, domain=D)`` reads it from the assets. ``domain`` picks the norm stats (None:
+    the only one); ``robot`` a layout (name in ``configs/robots/``, a ``RobotLayout`` or dict; None: identity);
+    ``dtype`` (e.g. ``"bfloat16"``) sets the compute dtype and casts the parameters; ``tokenizer_path`` a
+    sentencepiece model (default: ``assets/tokenizer.model`` if present).
+    """
+    if checkpoint_dir is None:
+        if isinstance(config, ModelConfig):
+            raise TypeError("create_trained_policy(config, checkpoint_dir, ...): checkpoint_dir is missing")
+        checkpoint_dir, config = config, None
+    layout = robots_lib.get_robot_layout(robot)  # fail on a bad robot before loading weights
+    assets = resolve_checkpoint(checkpoint_dir)
+    cfg = assets.config if config is None else config
+    if not isinstance(cfg, ModelConfig):
+        raise TypeError(f"create_trained_policy: expected a ModelConfig, found {type(cfg).__name__}")
+    domain, stats = assets.stats_for(domain)
+    if dtype is not None:
+        cfg = cfg.replace(dtype=str(jnp.dtype(dtype)))
+    model = model_from_params(cfg, assets.load_params(), dtype=None if dtype is None else jnp.dtype(dtype))
+    tok_path = tokenizer_path or assets.tokenizer_path
+    tokenizer = None
+    if tok_path is not None:
+        from ftp1_jax.models.tokenizer import PaligemmaTokenizer
+
+        tokenizer = PaligemmaTokenizer(tok_path, max_len=cfg.token_len)
+    return Policy(
+        model,
+        stats,
+        domain=domain,
+        robot=layout,
+        tokenizer=tokenizer,
+        num_steps=num_steps,
+        default_prompt=default_prompt,
+        seed=seed,
+        image_size=assets.data["image_size"],
+        use_domain_condition=assets.data["use_domain_condition"],
+        tactile_config=assets.tactile_config,
+        metadata={"checkpoint": str(assets.root), "checkpoint_kind": assets.kind, "domains": assets.domains},
+    )
