@@ -37,6 +37,8 @@ class ToyModelConfig:
     max_token_len: int = 16
     image_size: int = 32
     dtype: str = "float32"
+    attention_impl: str = "einsum"
+    tokenizer_path: str | None = None
     width: int = 32
 
     def create(self, rngs: nnx.Rngs) -> ToyModel:

@@ -223,10 +223,12 @@ def test_full_size_config_without_files_stops_at_once(tmp_path):
     msg = str(err.value)
     assert "--init.pi05_checkpoint=checkpoints/pi05_base/params  (not found)" in msg
     assert "--data.root=data/ftp1  (not found)" in msg and "--config=ftp1_toy" in msg
+    assert "--model.tokenizer_path=checkpoints/paligemma_tokenizer.model  (not found)" in msg
     assert not (tmp_path / "p").exists()
     fine = _config.get_config("ftp1_finetune", section_types=SECTIONS)
     assert _train.required_paths(fine) == {
         "init.ftp1_checkpoint": "runs/ftp1_pretrain/default/export",
+        "model.tokenizer_path": "checkpoints/paligemma_tokenizer.model",
         "data.root": "data/univtac",
     }
 

@@ -95,13 +95,18 @@ class ByteTokenizer:
 
 
 def make_tokenizer(cfg: ModelConfig, tokenizer_path: str | None = None):
-    """PaliGemma's sentencepiece tokenizer when a model file is given (argument or ``cfg.tokenizer_path``), else the
-    toy byte tokenizer."""
+    """The prompt tokenizer of a model: PaliGemma's sentencepiece model when a file is given (argument or
+    ``cfg.tokenizer_path``); the toy byte tokenizer for toy vocabularies; None for a PaliGemma-sized vocabulary with
+    no file (such a model needs the real tokenizer, and callers say so)."""
+    from ftp1_jax.models.gemma import PALIGEMMA_VOCAB_SIZE
+
     tokenizer_path = tokenizer_path or cfg.tokenizer_path
     if tokenizer_path:
         from ftp1_jax.models.tokenizer import PaligemmaTokenizer
 
         return PaligemmaTokenizer(tokenizer_path, max_len=cfg.token_len)
+    if cfg.vocab_size >= PALIGEMMA_VOCAB_SIZE:
+        return None
     return ByteTokenizer(cfg.vocab_size, cfg.token_len)
 
 

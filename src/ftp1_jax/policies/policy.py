@@ -716,12 +716,10 @@ def create_trained_policy(
     if dtype is not None:
         cfg = cfg.replace(dtype=str(jnp.dtype(dtype)))
     model = model_from_params(cfg, assets.load_params(), dtype=None if dtype is None else jnp.dtype(dtype))
-    tok_path = tokenizer_path or assets.tokenizer_path
-    tokenizer = None
-    if tok_path is not None:
-        from ftp1_jax.models.tokenizer import PaligemmaTokenizer
+    from ftp1_jax.models.batch import make_tokenizer
 
-        tokenizer = PaligemmaTokenizer(tok_path, max_len=cfg.token_len)
+    # The tokenizer training used: sentencepiece when a file is known, the byte tokenizer for toy vocabularies.
+    tokenizer = make_tokenizer(cfg, tokenizer_path or assets.tokenizer_path)
     return Policy(
         model,
         stats,

@@ -32,11 +32,12 @@ MIN_OPENING = 0.0
 # The pads' gel faces are this far below the wrist frame origin (the F/T site).
 PAD_CENTER_Z = -0.055
 N_FIXTURES = 5
+BOARD_HALF = (0.09, 0.06)  # wipe_board board half size; also the (static) touch-site size
 FAR = 5.0  # parking distance for fixtures a task does not use (never reached by anything)
 
 # Actuator gains.
 WRIST_KP = 4000.0
-FINGER_KP = 600.0
+FINGER_KP = 3000.0
 FINGER_FORCE_LIMIT = 25.0  # N per finger
 
 
@@ -73,29 +74,36 @@ def _box(name: str, pos, size, rgba, extra: str = "") -> str:
 
 def scene_xml() -> str:
     """The MJCF text of the shared scene (default sizes; tasks overwrite them per episode)."""
-    pad_y = MAX_OPENING / 2 + PAD_HALF[1]
+    pad_y = PAD_HALF[1]  # at joint position 0 the two gel faces touch; opening = q_l + q_r
     fixtures = "\n".join(
-        _box(f"fix{i}", (FAR + i, FAR, 0.02), (0.01, 0.01, 0.01), (0.55, 0.45, 0.35, 1), 'contype="0" conaffinity="0"')
+        _box(
+            f"fix{i}",
+            (FAR + i, FAR, 0.02),
+            (0.01, 0.01, 0.01),
+            (0.55, 0.45, 0.35, 1),
+            'contype="0" conaffinity="0"',
+        )
         for i in range(N_FIXTURES)
     )
     obj_pairs = "\n".join(
         f'<pair name="obj_fix{i}" geom1="obj" geom2="fix{i}" condim="3" friction="0.8 0.8 0.005 0.0001 0.0001"/>'
         for i in range(N_FIXTURES)
     )
-    finger = (
-        lambda side, sign: f"""
-        <body name="finger_{side}" pos="0 0 0">
-          <joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="{MIN_OPENING / 2:.4f} {MAX_OPENING / 2:.4f}"
-                 damping="8" armature="0.01"/>
-          <geom name="finger_{side}_g" type="box" pos="0 {sign * (pad_y + PAD_HALF[1] + FINGER_HALF[1]):.5f} {PAD_CENTER_Z + 0.015:.5f}"
-                size="{FINGER_HALF[0]} {FINGER_HALF[1]} {FINGER_HALF[2]}" rgba="0.3 0.3 0.35 1" contype="0" conaffinity="0" mass="0.05"/>
-          <body name="pad_{side}" pos="0 {sign * pad_y:.5f} {PAD_CENTER_Z:.5f}">
-            <site name="pad_{side}_s" size="0.004" rgba="0 0 0 0"/>
-            <geom name="pad_{side}" type="box" size="{PAD_HALF[0]} {PAD_HALF[1]} {PAD_HALF[2]}" rgba="0.85 0.85 0.9 1"
-                  contype="0" conaffinity="0" mass="0.01"/>
-          </body>
-        </body>"""
-    )
+
+    def finger(side, sign):
+        return f"""
+            <body name="finger_{side}" pos="0 0 0">
+              <joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="{MIN_OPENING / 2:.4f} {MAX_OPENING / 2:.4f}"
+                     damping="30" armature="0.05"/>
+              <geom name="finger_{side}_g" type="box" pos="0 {sign * (pad_y + PAD_HALF[1] + FINGER_HALF[1]):.5f} {PAD_CENTER_Z + 0.015:.5f}"
+                    size="{FINGER_HALF[0]} {FINGER_HALF[1]} {FINGER_HALF[2]}" rgba="0.3 0.3 0.35 1" contype="0" conaffinity="0" mass="0.05"/>
+              <body name="pad_{side}" pos="0 {sign * pad_y:.5f} {PAD_CENTER_Z:.5f}">
+                <site name="pad_{side}_s" size="0.004" rgba="0 0 0 0"/>
+                <geom name="pad_{side}" type="box" size="{PAD_HALF[0]} {PAD_HALF[1]} {PAD_HALF[2]}" rgba="0.85 0.85 0.9 1"
+                      contype="0" conaffinity="0" mass="0.01"/>
+              </body>
+            </body>"""
+
     return f"""
 <mujoco model="ftp1_sim_gripper">
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="pyramidal" iterations="8" ls_iterations="8"/>
@@ -106,8 +114,8 @@ def scene_xml() -> str:
   <worldbody>
     <light pos="0.3 -0.4 1.2" dir="-0.3 0.4 -1"/>
     <geom name="table" type="plane" size="0.6 0.6 0.01" rgba="0.92 0.92 0.88 1" contype="0" conaffinity="0"/>
-    <camera name="main" pos="0 -0.55 0.55" xyaxes="1 0 0 0 0.7071 0.7071" fovy="50"/>
-    <site name="board_s" pos="{FAR} {FAR} 0" size="0.01 0.01 0.01" type="box" rgba="0 0 0 0"/>
+    <camera name="main" pos="0 -0.3 0.28" xyaxes="1 0 0 0 0.6 0.8" fovy="50"/>
+    <site name="board_s" pos="{FAR} {FAR} 0" size="{BOARD_HALF[0]} {BOARD_HALF[1]} 0.01" type="box" rgba="0 0 0 0"/>
 {fixtures}
     <body name="carriage" pos="0 0 0" gravcomp="1">
       <joint name="wrist_x" type="slide" axis="1 0 0" range="-0.4 0.4" damping="150" armature="0.5"/>
@@ -116,7 +124,7 @@ def scene_xml() -> str:
       <geom name="carriage_g" type="sphere" size="0.005" mass="0.2" contype="0" conaffinity="0" rgba="0 0 0 0"/>
       <body name="wrist" pos="0 0 0" gravcomp="1">
         <site name="ft" size="0.005" rgba="0 0 0 0"/>
-        <camera name="wrist_cam" pos="0 -0.05 -0.005" xyaxes="1 0 0 0 0.866 0.5" fovy="75"/>
+        <camera name="wrist_cam" pos="-0.07 0 -0.01" xyaxes="0 -1 0 0.6 0 0.8" fovy="70"/>
         <geom name="palm" type="box" size="{PALM_HALF[0]} {PALM_HALF[1]} {PALM_HALF[2]}" rgba="0.25 0.25 0.3 1"
               contype="0" conaffinity="0" mass="0.3"/>
         {finger("l", -1)}
@@ -131,8 +139,8 @@ def scene_xml() -> str:
   <contact>
     <pair name="obj_table" geom1="obj" geom2="table" condim="3" friction="0.8 0.8 0.005 0.0001 0.0001"/>
 {obj_pairs}
-    <pair name="pad_l_obj" geom1="pad_l" geom2="obj" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001"/>
-    <pair name="pad_r_obj" geom1="pad_r" geom2="obj" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001"/>
+    <pair name="pad_l_obj" geom1="pad_l" geom2="obj" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"/>
+    <pair name="pad_r_obj" geom1="pad_r" geom2="obj" condim="3" friction="1.0 1.0 0.005 0.0001 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"/>
     <pair name="pad_l_table" geom1="pad_l" geom2="table" condim="1"/>
     <pair name="pad_r_table" geom1="pad_r" geom2="table" condim="1"/>
   </contact>

@@ -40,6 +40,7 @@ def required_paths(config: _config.TrainConfig) -> dict[str, str]:
     out = {
         f"init.{f}": getattr(config.init, f) for f in ("pi05_checkpoint", "t3_checkpoint", "ftp1_checkpoint")
     }
+    out["model.tokenizer_path"] = getattr(config.model, "tokenizer_path", None) or ""
     data = config.data
     if callable(getattr(data, "required_paths", None)):
         out.update({f"data.{k}": v for k, v in data.required_paths().items()})
@@ -106,6 +107,11 @@ def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
         return make  # another model type brings batches it can read
     # The model's host-side transform: prompts -> token ids (strings cannot enter the jitted step).
     tokenizer = model_batch.make_tokenizer(config.model)
+    if tokenizer is None:
+        raise MissingPathError(
+            "model.tokenizer_path is empty, but this model's vocabulary is PaliGemma's: set "
+            "--model.tokenizer_path=/path/to/paligemma_tokenizer.model. " + TOY_HINT
+        )
     return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer)
 
 
