@@ -222,9 +222,10 @@ def test_bad_inputs_give_clear_errors(ckpt, policy, fixture):
         policy.infer(dict(obs, **{"tactile_sensor/right_tactile_gripper": "DIGIT"}))
     with pytest.raises(InputValidationError, match="unexpected key"):
         policy.infer(dict(obs, velocity=np.zeros(3)))
-    with pytest.raises(ValueError, match="has no tokenizer"):
-        no_ids = {k: v for k, v in obs.items() if not k.startswith("tokenized_prompt")}
-        policy.infer(dict(no_ids, prompt="pick up the red cube"))
+    # A toy vocabulary (300 ids) gets the byte tokenizer training used, so a text prompt works too.
+    no_ids = {k: v for k, v in obs.items() if not k.startswith("tokenized_prompt")}
+    from_text = policy.infer(dict(no_ids, prompt="pick up the red cube"))["actions"]
+    assert np.all(np.isfinite(from_text))
     with pytest.raises(ValueError, match="must be given together"):
         policy.infer({k: v for k, v in obs.items() if k != "tokenized_prompt_mask"})
     with pytest.raises(ValueError, match=r"slots must be in 0..47, found \[0, 60\]"):
