@@ -58,7 +58,9 @@ def make_batch(model_cfg, rows: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--config", default="ftp1_pretrain_small")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--attention", default="cudnn", choices=["einsum", "xla", "cudnn"])

@@ -61,7 +61,7 @@ def test_trainer_loader_matches_and_merges(setup):
     from ftp1_jax.training import weights
     from ftp1_jax.training.config import InitConfig
 
-    fixture, cfg, source = setup
+    fixture, cfg, _source = setup
     loaded = ftp1_init.load_pi05_params(fixture / "checkpoint" / "params", cfg)
     init = InitConfig(
         allow_missing=(

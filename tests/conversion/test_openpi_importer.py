@@ -44,7 +44,7 @@ def fixture_params(shared_reference):
 
 
 def test_released_and_training_checkpoints_give_identical_params(fixture_params):
-    fixture, cfg, released = fixture_params
+    fixture, _cfg, released = fixture_params
     training = openpi_conv.read_openpi_params(fixture / "train_checkpoint" / "100" / "params")
     assert sorted(released) == sorted(training)
     for key in released:
@@ -78,7 +78,7 @@ def test_shape_mismatch_names_key_and_shapes(fixture_params):
 def test_unknown_and_missing_keys_are_errors(fixture_params):
     _, cfg, source = fixture_params
     extra = dict(source, **{"PaliGemma/llm/layers/attn/q_einsum/lora_a": np.zeros(3)})
-    with pytest.raises(ConversionError, match="neither converted nor explicitly skipped.*lora_a"):
+    with pytest.raises(ConversionError, match=r"neither converted nor explicitly skipped.*lora_a"):
         openpi_conv.convert_openpi(extra, param_shapes(cfg))
     missing = {k: v for k, v in source.items() if k != "time_mlp_in/bias"}
     with pytest.raises(ConversionError, match="time_mlp_in/bias"):

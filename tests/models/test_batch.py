@@ -48,7 +48,7 @@ def test_tokenize_and_filter():
 def test_observation_from_batch_and_loss():
     cfg = get_model_config("ftp1_debug")
     raw = numeric_only(tokenize_batch(_batch(cfg), ByteTokenizer(cfg.vocab_size, cfg.token_len)))
-    obs, actions, mask = observation_from_batch(raw, cfg)
+    obs, _actions, _mask = observation_from_batch(raw, cfg)
     assert set(obs.tactile) == {s.key for s in cfg.tactile_sensors}
     assert obs.tactile[cfg.tactile_sensors[0].key].values.shape == (2, 2, *cfg.tactile_sensors[0].shape)
     model = random_model(cfg)

@@ -122,7 +122,7 @@ def test_absent_sensor_group_does_not_reach_the_output(ftp1):
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     v = jax.jit(model.velocity_full)(bad, x, jnp.full((2,), 0.5))
     assert np.all(np.isfinite(np.asarray(v)))
-    tokens, valid = jax.jit(lambda o: model.tactile(o.tactile))(bad)
+    _tokens, valid = jax.jit(lambda o: model.tactile(o.tactile))(bad)
     assert not np.asarray(valid)[:, 2:4].any()  # the taxel slots are invalid for both examples
 
 
@@ -143,7 +143,7 @@ def test_masked_loss_counts_only_supervised_dims(ftp1):
 
     loss, sq = both(rng, obs, actions, mask)
     sq = np.asarray(sq)
-    expected = sq[..., list(range(9)) + [44]].sum() / (2 * cfg.action_horizon * 10)
+    expected = sq[..., [*list(range(9)), 44]].sum() / (2 * cfg.action_horizon * 10)
     assert float(loss) == pytest.approx(float(expected), rel=1e-5)
     assert float(loss) != pytest.approx(float(sq.mean()), rel=1e-3)  # the unsupervised dims would change it
 

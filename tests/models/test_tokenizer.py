@@ -76,5 +76,5 @@ def test_truncation_and_missing_model(sp_model, tmp_path):
     tok = PaligemmaTokenizer(sp_model, max_len=4)
     ids, mask = tok.tokenize("pick up the red cube insert the peg")
     assert mask.all() and ids.shape == (4,)
-    with pytest.raises(FileNotFoundError, match="paligemma_tokenizer.model"):
+    with pytest.raises(FileNotFoundError, match=r"paligemma_tokenizer\.model"):
         PaligemmaTokenizer(tmp_path / "nope.model")

@@ -25,6 +25,6 @@ def test_scripts_train_ftp1_toy_loss_falls(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records]
-    assert len(losses) == 4 and all(l == l for l in losses)
+    assert len(losses) == 4 and all(x == x for x in losses)
     assert losses[-1] < 0.8 * losses[0], losses
     assert (run / "export").is_dir()

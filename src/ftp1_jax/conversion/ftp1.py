@@ -57,7 +57,9 @@ def stack_layers(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             out[key] = value
     for (prefix, rest), layers in groups.items():
         if sorted(layers) != list(range(len(layers))):
-            raise ConversionError(f"{prefix}.*.{rest}: layer indices {sorted(layers)} are not contiguous from 0")
+            raise ConversionError(
+                f"{prefix}.*.{rest}: layer indices {sorted(layers)} are not contiguous from 0"
+            )
         out[f"{prefix}.*.{rest}"] = np.stack([layers[i] for i in range(len(layers))])
     return out
 
@@ -119,21 +121,34 @@ def make_rules(cfg: ModelConfig):
         p = re.escape(prefix)
         layer = ("llm", "layers", "experts", name)
         table += [
-            (p + r"layers\.\*\.self_attn\.q_proj\.weight", lambda m, n=layer: Target((*n, "q_einsum", "w"), _q(heads))),
-            (p + r"layers\.\*\.self_attn\.o_proj\.weight", lambda m, n=layer: Target((*n, "attn_vec_einsum", "w"), _out(heads))),
-            (p + r"layers\.\*\.mlp\.down_proj\.weight", lambda m, n=layer: Target((*n, "mlp", "linear"), _linear)),
+            (
+                p + r"layers\.\*\.self_attn\.q_proj\.weight",
+                lambda m, n=layer: Target((*n, "q_einsum", "w"), _q(heads)),
+            ),
+            (
+                p + r"layers\.\*\.self_attn\.o_proj\.weight",
+                lambda m, n=layer: Target((*n, "attn_vec_einsum", "w"), _out(heads)),
+            ),
+            (
+                p + r"layers\.\*\.mlp\.down_proj\.weight",
+                lambda m, n=layer: Target((*n, "mlp", "linear"), _linear),
+            ),
             (
                 p + r"layers\.\*\.(input_layernorm|post_attention_layernorm)\.weight",
                 lambda m, n=layer: Target((*n, _norm_name(m[1]), "scale")),
             ),
             (
                 p + r"layers\.\*\.(input_layernorm|post_attention_layernorm)\.dense\.(weight|bias)",
-                lambda m, n=layer: Target((*n, _norm_name(m[1]), "modulation", _kb(m[2])), _linear if m[2] == "weight" else None),
+                lambda m, n=layer: Target(
+                    (*n, _norm_name(m[1]), "modulation", _kb(m[2])), _linear if m[2] == "weight" else None
+                ),
             ),
             (p + r"norm\.weight", lambda m, n=name: Target(("llm", "final_norms", n, "scale"))),
             (
                 p + r"norm\.dense\.(weight|bias)",
-                lambda m, n=name: Target(("llm", "final_norms", n, "modulation", _kb(m[1])), _linear if m[1] == "weight" else None),
+                lambda m, n=name: Target(
+                    ("llm", "final_norms", n, "modulation", _kb(m[1])), _linear if m[1] == "weight" else None
+                ),
             ),
         ]
     v = re.escape(VISION)
@@ -142,10 +157,19 @@ def make_rules(cfg: ModelConfig):
             re.escape(PWE) + r"paligemma\.(lm_head|model\.language_model\.embed_tokens)\.weight",
             lambda m: Target(("llm", "embedder", "input_embedding")),
         ),
-        (re.escape(PWE) + r"(gemma_expert|gemma_tactile_expert)\.lm_head\.weight", lambda m: Skip("dead lm_head, unused by FTP-1")),
-        (v + r"embeddings\.patch_embedding\.weight", lambda m: Target(("img", "patch_embed", "kernel"), _conv)),
+        (
+            re.escape(PWE) + r"(gemma_expert|gemma_tactile_expert)\.lm_head\.weight",
+            lambda m: Skip("dead lm_head, unused by FTP-1"),
+        ),
+        (
+            v + r"embeddings\.patch_embedding\.weight",
+            lambda m: Target(("img", "patch_embed", "kernel"), _conv),
+        ),
         (v + r"embeddings\.patch_embedding\.bias", lambda m: Target(("img", "patch_embed", "bias"))),
-        (v + r"embeddings\.position_embedding\.weight", lambda m: Target(("img", "pos_embed"), lambda w: w[None])),
+        (
+            v + r"embeddings\.position_embedding\.weight",
+            lambda m: Target(("img", "pos_embed"), lambda w: w[None]),
+        ),
         (
             v + r"encoder\.layers\.\*\.layer_norm(1|2)\.(weight|bias)",
             lambda m: Target(("img", "blocks", f"norm{m[1]}", "scale" if m[2] == "weight" else "bias")),
@@ -158,13 +182,22 @@ def make_rules(cfg: ModelConfig):
             v + r"encoder\.layers\.\*\.self_attn\.(q|k|v)_proj\.bias",
             lambda m: Target(("img", "blocks", "attn", _qkv_name(m[1]), "bias"), _vision_qkv_bias(vheads)),
         ),
-        (v + r"encoder\.layers\.\*\.self_attn\.out_proj\.weight", lambda m: Target(("img", "blocks", "attn", "out", "kernel"), _vision_out(vheads))),
-        (v + r"encoder\.layers\.\*\.self_attn\.out_proj\.bias", lambda m: Target(("img", "blocks", "attn", "out", "bias"))),
+        (
+            v + r"encoder\.layers\.\*\.self_attn\.out_proj\.weight",
+            lambda m: Target(("img", "blocks", "attn", "out", "kernel"), _vision_out(vheads)),
+        ),
+        (
+            v + r"encoder\.layers\.\*\.self_attn\.out_proj\.bias",
+            lambda m: Target(("img", "blocks", "attn", "out", "bias")),
+        ),
         (
             v + r"encoder\.layers\.\*\.mlp\.(fc1|fc2)\.(weight|bias)",
             lambda m: Target(("img", "blocks", m[1], _kb(m[2])), _linear if m[2] == "weight" else None),
         ),
-        (v + r"post_layernorm\.(weight|bias)", lambda m: Target(("img", "final_norm", "scale" if m[1] == "weight" else "bias"))),
+        (
+            v + r"post_layernorm\.(weight|bias)",
+            lambda m: Target(("img", "final_norm", "scale" if m[1] == "weight" else "bias")),
+        ),
         (
             re.escape(PWE) + r"paligemma\.model\.multi_modal_projector\.linear\.(weight|bias)",
             lambda m: Target(("img", "head", _kb(m[1])), _linear if m[1] == "weight" else None),
@@ -173,8 +206,14 @@ def make_rules(cfg: ModelConfig):
             r"(action_in_proj|action_out_proj|time_mlp_in|time_mlp_out)\.(weight|bias)",
             lambda m: Target((m[1], _kb(m[2])), _linear if m[2] == "weight" else None),
         ),
-        (r"ema_hpt_tactile_encoder\..*", lambda m: Skip("EMA copy of the tactile encoder (FTP-1 variant), not used")),
-        (re.escape(PWE) + r"gemma_tactile_pred_expert\..*", lambda m: Skip("future-tactile prediction expert (FTP-1 variant)")),
+        (
+            r"ema_hpt_tactile_encoder\..*",
+            lambda m: Skip("EMA copy of the tactile encoder (FTP-1 variant), not used"),
+        ),
+        (
+            re.escape(PWE) + r"gemma_tactile_pred_expert\..*",
+            lambda m: Skip("future-tactile prediction expert (FTP-1 variant)"),
+        ),
     ]
     return regex_rule(table)
 
@@ -200,22 +239,31 @@ def fused_gemma_weights(
     """
     out, used = {}, {}
     for name, prefix in EXPERT_PREFIX.items():
-        k_key, v_key = f"{prefix}layers.*.self_attn.k_proj.weight", f"{prefix}layers.*.self_attn.v_proj.weight"
+        k_key, v_key = (
+            f"{prefix}layers.*.self_attn.k_proj.weight",
+            f"{prefix}layers.*.self_attn.v_proj.weight",
+        )
         g_key, u_key = f"{prefix}layers.*.mlp.gate_proj.weight", f"{prefix}layers.*.mlp.up_proj.weight"
         present = [k in tensors for k in (k_key, v_key, g_key, u_key)]
         if not any(present):
             continue
         if not all(present):
-            raise ConversionError(f"expert {name}: k/v/gate/up projections are incomplete in model.safetensors")
+            raise ConversionError(
+                f"expert {name}: k/v/gate/up projections are incomplete in model.safetensors"
+            )
         kv_heads = cfg.vlm.num_kv_heads
-        k, v = tensors[k_key], tensors[v_key]  # [L, K*H, D]
-        lead, kh, d = k.shape[:-2], k.shape[-2], k.shape[-1]
-        to_kdh = lambda w: np.swapaxes(w.reshape(*lead, kv_heads, kh // kv_heads, d), -1, -2)  # noqa: E731
+        to_kdh = _q(kv_heads)  # [L, K*H, D] -> [L, K, D, H], the same reshape as the query heads
+        k, v = tensors[k_key], tensors[v_key]
         kv_path = ("llm", "layers", "experts", name, "kv_einsum", "w")
         mlp_path = ("llm", "layers", "experts", name, "mlp", "gating_einsum")
         out[kv_path] = np.stack([to_kdh(k), to_kdh(v)], axis=1)
         out[mlp_path] = np.stack([_linear(tensors[g_key]), _linear(tensors[u_key])], axis=1)
-        used |= {k_key: "/".join(kv_path), v_key: "/".join(kv_path), g_key: "/".join(mlp_path), u_key: "/".join(mlp_path)}
+        used |= {
+            k_key: "/".join(kv_path),
+            v_key: "/".join(kv_path),
+            g_key: "/".join(mlp_path),
+            u_key: "/".join(mlp_path),
+        }
     return out, used
 
 
@@ -226,7 +274,9 @@ def _gemma_geometry(name: str, sizes: dict) -> gemma.GemmaConfig | str:
         return gemma.GemmaConfig(**variants[name])
     if name in gemma.GEMMA_VARIANTS:
         return name
-    raise ConversionError(f"Gemma variant {name!r} is neither built in {sorted(gemma.GEMMA_VARIANTS)} nor in the sizes file")
+    raise ConversionError(
+        f"Gemma variant {name!r} is neither built in {sorted(gemma.GEMMA_VARIANTS)} nor in the sizes file"
+    )
 
 
 def model_config_from_ftp1(
@@ -314,7 +364,9 @@ def convert_ftp1(
     ckpt_dir = pathlib.Path(ckpt_dir)
     model_file = ckpt_dir / "model.safetensors"
     if not model_file.is_file():
-        raise FileNotFoundError(f"{model_file} not found (an FTP-1 checkpoint step folder holds model.safetensors)")
+        raise FileNotFoundError(
+            f"{model_file} not found (an FTP-1 checkpoint step folder holds model.safetensors)"
+        )
     tensors = load_safetensors(model_file)
     target = param_shapes(cfg)
 
@@ -328,7 +380,9 @@ def convert_ftp1(
     rest = {k: v for k, v in tensors.items() if k not in used_tactile and k not in used_state}
     leftovers = sorted(k for k in rest if k.startswith(("hpt_tactile_encoder.", "state_encoder.")))
     if leftovers:
-        raise ConversionError(f"{model_file}: tactile/state keys not consumed by their converters: {leftovers[:8]}")
+        raise ConversionError(
+            f"{model_file}: tactile/state keys not consumed by their converters: {leftovers[:8]}"
+        )
     stacked = stack_layers(rest)
     fused, fused_used = fused_gemma_weights(stacked, cfg)
     stacked = {k: v for k, v in stacked.items() if k not in fused_used}

@@ -91,8 +91,8 @@ def load_pi05_params(path: str | pathlib.Path, model_config: ModelConfig | None 
         if isinstance(decision, Skip):
             continue
         value = decision.transform(value) if decision.transform is not None else value
-        if model_config is not None and openpi_conv.ADARMS_KERNEL.fullmatch(key):
-            if value.shape[-2] != model_config.adarms_cond_dim:
-                value = openpi_conv.adarms_rows_for_wider_condition(value, model_config.adarms_cond_dim)
+        widen = model_config is not None and openpi_conv.ADARMS_KERNEL.fullmatch(key)
+        if widen and value.shape[-2] != model_config.adarms_cond_dim:
+            value = openpi_conv.adarms_rows_for_wider_condition(value, model_config.adarms_cond_dim)
         out[decision.path] = value
     return params_io.unflatten(out)

@@ -127,7 +127,7 @@ def adarms_rows_for_wider_condition(kernel: np.ndarray, cond_dim: int) -> np.nda
         raise ValueError(
             f"adaRMS kernel has {w} condition rows; cannot widen to {cond_dim} (expected {2 * w})"
         )
-    pad = np.zeros(kernel.shape[:-2] + (cond_dim - w, kernel.shape[-1]), kernel.dtype)
+    pad = np.zeros((*kernel.shape[:-2], cond_dim - w, kernel.shape[-1]), kernel.dtype)
     return np.concatenate([pad, kernel], axis=-2)
 
 

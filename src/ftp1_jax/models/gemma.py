@@ -197,7 +197,9 @@ def attention_weights_einsum(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
-def attention_fused(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, implementation: str) -> jax.Array:
+def attention_fused(
+    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, implementation: str
+) -> jax.Array:
     """The same attention through ``jax.nn.dot_product_attention`` (``xla`` or the fused ``cudnn`` kernel).
 
     q [B, T, N, H] (already scaled), k/v [B, S, K, H], mask [B, T, S]. Query rows with no visible key (padding) are
@@ -337,7 +339,9 @@ class Transformer(nnx.Module):
         self.dtype = dtype
         self.remat_policy = remat_policy
         self.embedder = Embedder(vocab_size, first.width, rngs=rngs)
-        self.layers = make_stacked(lambda r: Block(experts, attention_impl=attention_impl, rngs=r), first.depth, rngs)
+        self.layers = make_stacked(
+            lambda r: Block(experts, attention_impl=attention_impl, rngs=r), first.depth, rngs
+        )
         self.final_norms = nnx.Dict(
             {e.name: RMSNorm(e.config.width, e.adarms_cond_dim, rngs=rngs) for e in experts}
         )
