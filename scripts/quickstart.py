@@ -1,0 +1,146 @@
+#!/usr/bin/env python
+"""The toy run on the simulated tactile benchmark, end to end, on a CPU.
+
+    python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can,insert_hole] [--episodes 6]
+        [--eval-episodes 4] [--steps 300]
+
+1. generate scripted-expert episodes in MuJoCo MJX for each task (FTP-1's zarr format), unless present;
+2. compute their per-domain normalisation statistics;
+3. train the toy FTP-1 (`configs/train/ftp1_toy_sim.toml`, the `ftp1_toy` model) on them;
+4. evaluate the trained policy closed loop in the simulator beside the scripted expert and a random policy;
+5. print the success table (the last line is one JSON object with every number).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import pathlib
+import sys
+import time
+
+SENSOR = "SimGelSight,SimWristFT"
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/quickstart"))
+    parser.add_argument("--tasks", default="lift_can,insert_hole", help="comma-separated sim task names")
+    parser.add_argument("--episodes", type=int, default=6, help="expert episodes generated per task")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=4, help="closed-loop episodes per task and policy"
+    )
+    parser.add_argument("--steps", type=int, default=300, help="training steps")
+    parser.add_argument("--image-size", type=int, default=64, help="simulated camera resolution")
+    parser.add_argument("--tactile-size", type=int, default=32, help="simulated gel-pad image resolution")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    for noisy in ("absl", "orbax", "jax"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    from ftp1_jax import sim
+    from ftp1_jax.sim import api as sim_api
+    from ftp1_jax.data.config import DomainConfig
+    from ftp1_jax.data.norm_stats import compute_norm_stats
+    from ftp1_jax.training import train
+    from ftp1_jax.training.config import get_config
+
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in sim.TASK_NAMES]
+    if unknown:
+        print(f"unknown task(s) {unknown}; known: {list(sim.TASK_NAMES)}", file=sys.stderr)
+        return 2
+    t_start = time.time()
+    data_root = args.out / "sim_data"
+    env = sim_api.make_env(sim_api.parse_sensors(SENSOR), args.tactile_size, args.image_size)
+
+    # 1. data
+    for task in tasks:
+        store = data_root / task / f"{task}.zarr"
+        if store.exists():
+            print(f"[data] {store} exists, kept")
+            continue
+        summary = sim.generate(
+            task,
+            SENSOR,
+            episodes=args.episodes,
+            out_dir=data_root / task,
+            image_size=args.image_size,
+            tactile_size=args.tactile_size,
+            sim=env,
+        )
+        print(
+            f"[data] {task}: {summary['episodes']} episodes, {summary['frames']} frames, {summary['seconds']:.0f} s"
+        )
+
+    # 2. norm stats
+    cfg = get_config(
+        "ftp1_toy_sim",
+        {
+            "checkpoint_dir": str(args.out / "train"),
+            "num_train_steps": str(args.steps),
+            "overwrite": "true",
+        },
+    )
+    domains = tuple(DomainConfig(name=f"Sim_{t}", path=str((data_root / t).resolve())) for t in tasks)
+    stats_dir = args.out / "norm_stats"
+    data_cfg = dataclasses.replace(cfg.data, domains=domains, norm_stats_dir=str(stats_dir.resolve()))
+    compute_norm_stats(data_cfg, stats_dir)
+    print(f"[stats] {stats_dir}")
+
+    # 3. training
+    cfg = dataclasses.replace(cfg, data=data_cfg)
+    result = train.main(cfg)
+    records = result["records"]
+    print(
+        f"[train] loss {records[0]['loss']:.4f} -> {records[-1]['loss']:.4f} over {result['final_step']} steps"
+    )
+    export = pathlib.Path(result["run_dir"]) / "export"
+
+    # 4. evaluation
+    rows = []
+    for task in tasks:
+        for name in ("trained", "expert", "random"):
+            policy = sim.load_checkpoint_policy(export, task, SENSOR) if name == "trained" else name
+            out = sim.evaluate(
+                policy,
+                task,
+                SENSOR,
+                episodes=args.eval_episodes,
+                image_size=args.image_size,
+                tactile_size=args.tactile_size,
+                sim=env,
+                policy_name=name,
+            )
+            rows.append(
+                {"task": task, "policy": name, **{k: out[k] for k in ("success_rate", "ci95", "episodes")}}
+            )
+            print(f"[eval] {task:14s} {name:8s} {out['success_rate']:.2f}  ({out['episodes']} episodes)")
+
+    # 5. table
+    print()
+    print(f"{'task':14s} " + " ".join(f"{p:>8s}" for p in ("trained", "expert", "random")))
+    for task in tasks:
+        rates = {r["policy"]: r["success_rate"] for r in rows if r["task"] == task}
+        print(f"{task:14s} " + " ".join(f"{rates[p]:8.2f}" for p in ("trained", "expert", "random")))
+    print(
+        json.dumps(
+            {
+                "minutes": round((time.time() - t_start) / 60, 1),
+                "final_loss": records[-1]["loss"],
+                "results": rows,
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
