@@ -46,9 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     for noisy in ("absl", "orbax", "jax"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     from ftp1_jax import sim
-    from ftp1_jax.sim import api as sim_api
     from ftp1_jax.data.config import DomainConfig
     from ftp1_jax.data.norm_stats import compute_norm_stats
+    from ftp1_jax.sim import api as sim_api
     from ftp1_jax.training import train
     from ftp1_jax.training.config import get_config
 
