@@ -27,6 +27,7 @@ from ftp1_jax.models.loading import abstract_model
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
 from ftp1_jax.shared import params_io
+from ftp1_jax.tools.flops import model_flops
 
 H100_BF16_DENSE_TFLOPS = 989.0  # SXM, dense (no sparsity)
 
@@ -145,6 +146,7 @@ def main() -> None:
     stats = device.memory_stats() or {}
     peak = stats.get("peak_bytes_in_use", float("nan"))
     med = float(np.median(ms))
+    analytic = model_flops(cfg, batch=args.batch, image_pads=2).sampling(args.steps)
     result = {
         "device": device.device_kind,
         "preset": "ftp1_debug" if args.tiny else args.preset,
@@ -157,6 +159,9 @@ def main() -> None:
         "p90_ms": round(float(np.percentile(ms, 90)), 3),
         "p99_ms": round(float(np.percentile(ms, 99)), 3),
         "peak_memory_gib": round(peak / 2**30, 2) if peak == peak else None,
+        "analytic_flops": analytic,
+        "analytic_tflops_per_s": round(analytic / (med / 1e3) / 1e12, 1),
+        "analytic_fraction_of_bf16_peak": round(analytic / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4),
         "xla_flops": flops,
         "tflops_achieved": round(flops / (med / 1e3) / 1e12, 1) if flops == flops else None,
         "fraction_of_bf16_peak": round(flops / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4)

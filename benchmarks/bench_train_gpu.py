@@ -24,6 +24,7 @@ from jax.sharding import NamedSharding
 
 from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.tools.flops import train_step_flops
 from ftp1_jax.training import domain_step
 from ftp1_jax.training import init as train_init
 from ftp1_jax.training import sharding
@@ -116,6 +117,9 @@ def main() -> None:
         times.append(time.perf_counter() - t)
     ms = np.asarray(times) * 1e3
     med = float(np.median(ms))
+    analytic = train_step_flops(
+        model_cfg, batch=args.batch * n, image_pads=2, remat=args.remat == "nothing_saveable"
+    )
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     print(
@@ -134,6 +138,10 @@ def main() -> None:
                 "samples_per_s": round(args.batch * n / (med / 1e3), 2),
                 "peak_memory_gib": round(peak / 2**30, 2) if peak else None,
                 "loss": float(np.asarray(metrics["loss"])),
+                "analytic_flops_per_step": analytic,
+                "analytic_fraction_of_bf16_peak": round(
+                    analytic / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4
+                ),
                 "xla_flops_per_step": flops,
                 "fraction_of_bf16_peak": round(flops / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4)
                 if flops == flops
