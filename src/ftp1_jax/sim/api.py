@@ -28,7 +28,7 @@ def parse_sensors(sensor: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
 
 
 def make_env(
-    sensors, tactile_size: int = 64, camera_size: int = 224, calibration: dict | None = None
+    sensors, tactile_size: int = 32, camera_size: int = 64, calibration: dict | None = None
 ) -> env_mod.SimEnv:
     """A SimEnv for the given sensors and image sizes (calibration overrides as in ``tactile``)."""
     calib = tactile.calibration_from_dict(calibration)
@@ -84,8 +84,8 @@ def generate(
     episodes: int = 4,
     out_dir: str | pathlib.Path = "data/sim",
     seed: int = 0,
-    image_size: int = 224,
-    tactile_size: int = 64,
+    image_size: int = 64,
+    tactile_size: int = 32,
     batch_size: int = 8,
     image_codec: str = "none",
     only_successes: bool = True,
@@ -200,8 +200,8 @@ def evaluate(
     sensor="SimGelSight,SimWristFT",
     episodes: int = 4,
     seed: int = 1_000_000,
-    image_size: int = 224,
-    tactile_size: int = 64,
+    image_size: int = 64,
+    tactile_size: int = 32,
     batch_size: int = 8,
     replan_every: int = 8,
     horizon: int | None = None,
