@@ -147,7 +147,8 @@ def generate(
 def load_checkpoint_policy(checkpoint_dir: str | pathlib.Path, task: str, sensor):
     """THE HOOK for trained policies: build a policy from a training checkpoint for closed-loop eval.
 
-    Uses ``ftp1_jax.policies.policy.create_trained_policy(checkpoint_dir)``; the returned object must have
+    Uses ``ftp1_jax.policies.policy.create_trained_policy(checkpoint_dir, domain="Sim_<task>", robot="sim")``
+    (the sim robot layout, ``configs/robots/sim.toml``); the returned object must have
     ``infer(obs) -> {"actions": (H, 120)}``. When it exposes ``action_dim`` or ``tactile_sensors``, they are
     checked against the sim (120 and the requested sensor names).
     """
@@ -155,7 +156,7 @@ def load_checkpoint_policy(checkpoint_dir: str | pathlib.Path, task: str, sensor
         from ftp1_jax.policies.policy import create_trained_policy
     except ImportError as e:
         raise RuntimeError(
-            "load_checkpoint_policy: ftp1_jax.policies.policy.create_trained_policy is not available yet "
+            "load_checkpoint_policy: ftp1_jax.policies.policy.create_trained_policy could not be imported "
             f"({e}); use --policy expert or --policy random"
         ) from e
     path = pathlib.Path(checkpoint_dir)
