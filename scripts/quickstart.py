@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """The toy run on the simulated tactile benchmark, end to end, on a CPU.
 
-    python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can,insert_hole] [--episodes 6]
-        [--eval-episodes 4] [--steps 300]
+    python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can,insert_hole] [--episodes 12]
+        [--eval-episodes 4] [--steps 600]
 
 1. generate scripted-expert episodes in MuJoCo MJX for each task (FTP-1's zarr format), unless present;
 2. compute their per-domain normalisation statistics;
@@ -30,11 +30,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/quickstart"))
     parser.add_argument("--tasks", default="lift_can,insert_hole", help="comma-separated sim task names")
-    parser.add_argument("--episodes", type=int, default=6, help="expert episodes generated per task")
+    parser.add_argument("--episodes", type=int, default=12, help="expert episodes generated per task")
     parser.add_argument(
         "--eval-episodes", type=int, default=4, help="closed-loop episodes per task and policy"
     )
-    parser.add_argument("--steps", type=int, default=300, help="training steps")
+    parser.add_argument("--steps", type=int, default=600, help="training steps")
     parser.add_argument("--image-size", type=int, default=64, help="simulated camera resolution")
     parser.add_argument("--tactile-size", type=int, default=32, help="simulated gel-pad image resolution")
     return parser.parse_args(argv)
