@@ -1,17 +1,23 @@
 """Data-loader throughput on one CPU core for a released-style sample, against raw chunk decode.
 
-    python benchmarks/bench_data.py [--episodes 4 --length 120 --samples 200 --keep DIR]
+    python benchmarks/bench_data.py [--episodes 4 --length 120 --samples 200 --rounds 5 --keep DIR]
 
 Sample: two 224x224 cameras stored with FTP-1's JPEG XL compressor (one frame per chunk), one GelSightMini
 group of two 224x224x3 pads and an ATI-Mini45 F/T group (Blosc zstd, as FTP-1's parsers write tactile),
-right arm + gripper, horizon 32. The process is pinned to one core. Reported:
+right arm + gripper, horizon 32. The process is pinned to one core. Reported, for both loader modes:
 
-- raw decode: per sample, decoding (numcodecs, no cache) every chunk that sample touches;
-- loader: ``DomainSource[i]`` (read + 120-D state/actions + masks + tactile resize + normalisation) on the
-  same random indices; overhead = loader / raw - 1; also with ``tactile_images_on_device`` (image tactile
-  stays uint8 and is normalised on the accelerator by a per-channel affine);
-- backend comparison for one random frame of the (blosc) tactile array: our chunk reader, zarr-python,
-  tensorstore (tensorstore cannot open the JPEG XL camera arrays at all).
+- raw decode: per sample, decoding (numcodecs, no cache, bytes already in memory) every chunk that sample
+  touches;
+- loader: ``DomainSource[i]`` (file read + decode + 120-D state/actions + masks + tactile resize +
+  normalisation) on the same random indices, with image tactile normalised to float32 on the CPU
+  (``host``) or left uint8 for the accelerator (``tactile_images_on_device``, ``device``);
+- overhead = loader / raw - 1, and samples/s = 1 / loader time.
+
+Raw decode and both modes run interleaved sample by sample (so load from other processes hits all three
+alike), in ``--rounds`` rounds of ``--samples`` fresh random indices each. ``ms_per_sample`` is the median
+over rounds of each round's mean (the figure samples/s and overhead use); ``per_sample_median_ms`` is the
+median over all samples. Also: one random frame of the (blosc) tactile array read by our chunk reader,
+zarr-python and tensorstore (tensorstore cannot open the JPEG XL camera arrays at all).
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ def main() -> None:
     )
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--length", type=int, default=120)
-    parser.add_argument("--samples", type=int, default=200)
+    parser.add_argument("--samples", type=int, default=200, help="random samples per round")
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument(
         "--keep", type=pathlib.Path, default=None, help="reuse/keep the generated dataset here"
     )
@@ -84,7 +91,6 @@ def main() -> None:
     src = DomainSource(dom, spec, stats)
     src_dev = DomainSource(dom, spec, stats, tactile_images_on_device=True)
     rng = np.random.default_rng(0)
-    idx = rng.integers(0, len(src), size=args.samples)
 
     # Raw decode of the chunks each sample touches.
     reader = src.readers[0]
@@ -106,27 +112,48 @@ def main() -> None:
             out += [(k, j) for j in range(lo // c, hi // c + 1)]
         return out
 
-    blobs = [
-        [(metas[k].chunk_file(j).read_bytes(), metas[k].compressor_config) for k, j in chunks_of(i)]
-        for i in idx
-    ]
-    # Interleaved per sample (raw decode, loader, loader with on-device tactile images) so that load from
-    # other processes on the machine hits all three alike.
-    src[int(idx[0])]
-    src_dev[int(idx[0])]
-    times = np.zeros((3, len(idx)))
-    for n, i in enumerate(idx):
-        t0 = time.perf_counter()
-        for raw, cfg in blobs[n]:
-            get_codec(cfg).decode(raw)
-        t1 = time.perf_counter()
-        src[int(i)]
-        t2 = time.perf_counter()
-        src_dev[int(i)]
-        t3 = time.perf_counter()
-        times[:, n] = (t1 - t0, t2 - t1, t3 - t2)
-    raw_s, load_s, load_dev_s = times.mean(axis=1)
-    med = np.median(times, axis=1)
+    src[0]
+    src_dev[0]
+    rounds = []  # (rounds, 3, samples): raw decode, loader host, loader device
+    for _ in range(args.rounds):
+        idx = rng.integers(0, len(src), size=args.samples)
+        blobs = [
+            [(metas[k].chunk_file(j).read_bytes(), metas[k].compressor_config) for k, j in chunks_of(i)]
+            for i in idx
+        ]
+        times = np.zeros((3, len(idx)))
+        for n, i in enumerate(idx):
+            t0 = time.perf_counter()
+            for raw, cfg in blobs[n]:
+                get_codec(cfg).decode(raw)
+            t1 = time.perf_counter()
+            src[int(i)]
+            t2 = time.perf_counter()
+            src_dev[int(i)]
+            t3 = time.perf_counter()
+            times[:, n] = (t1 - t0, t2 - t1, t3 - t2)
+        rounds.append(times)
+    all_t = np.stack(rounds)
+    per_round = all_t.mean(axis=2)  # (rounds, 3)
+    med_round = np.median(per_round, axis=0)
+    med_sample = np.median(all_t.transpose(1, 0, 2).reshape(3, -1), axis=1)
+    raw_s = float(med_round[0])
+
+    def mode(col: int) -> dict:
+        over = per_round[:, col] / per_round[:, 0] - 1.0
+        return {
+            "raw_decode_ms_per_sample": raw_s * 1e3,
+            "loader_ms_per_sample": float(med_round[col]) * 1e3,
+            "overhead_pct": (float(med_round[col]) / raw_s - 1.0) * 100.0,
+            "overhead_pct_per_round": [round(float(x) * 100.0, 1) for x in over],
+            "samples_per_s_one_core": 1.0 / float(med_round[col]),
+            "per_sample_median_ms": {
+                "raw_decode": float(med_sample[0]) * 1e3,
+                "loader": float(med_sample[col]) * 1e3,
+            },
+            "goal_overhead_le_25pct": bool(float(med_round[col]) / raw_s - 1.0 <= 0.25),
+            "goal_ge_50_samples_per_s": bool(1.0 / float(med_round[col]) >= 50.0),
+        }
 
     # Backends for the blosc tactile array (random single frames).
     import zarr
@@ -171,16 +198,11 @@ def main() -> None:
         ts_ms, ts_jxl = float("nan"), "tensorstore not installed"
 
     result = {
-        "samples": len(idx),
-        "raw_decode_ms_per_sample": raw_s * 1e3,
-        "loader_ms_per_sample": load_s * 1e3,
-        "loader_samples_per_s_one_core": 1.0 / load_s,
-        "raw_decode_samples_per_s_one_core": 1.0 / raw_s,
-        "loader_overhead_over_raw_decode_pct": (load_s / raw_s - 1.0) * 100.0,
-        "loader_tactile_images_on_device_ms_per_sample": load_dev_s * 1e3,
-        "loader_tactile_images_on_device_samples_per_s_one_core": 1.0 / load_dev_s,
-        "loader_tactile_images_on_device_overhead_pct": (load_dev_s / raw_s - 1.0) * 100.0,
-        "median_ms_raw_loader_loader_on_device": [float(x) * 1e3 for x in med],
+        "samples": int(all_t.shape[2]),
+        "rounds": int(all_t.shape[0]),
+        "load_average_1_5_15_min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "host_float32_tactile": mode(1),
+        "tactile_images_on_device": mode(2),
         "tactile_frame_read_ms": {"ours": ours_ms, "zarr_python": zarr_ms, "tensorstore": ts_ms},
         "tensorstore_on_jpegxl_camera": ts_jxl,
     }

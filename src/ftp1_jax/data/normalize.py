@@ -19,6 +19,7 @@ float64 arrays for state/actions); per-domain stats first, then the shared ones.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -168,11 +169,88 @@ def _normalize_uint8_lut(x: np.ndarray, params: dict, norm_type: str, dtype: Any
     if len(shape) > 1:  # per-element stats over more than the last axis: no small table
         return _direct(x, params, norm_type, dtype)
     c = x.shape[-1]
-    values = np.broadcast_to(np.arange(256, dtype=np.uint8)[:, None], (256, c))
-    lut = _direct(values, params, norm_type, dtype)  # (256, C)
+    table = _uint8_table(params, norm_type, np.dtype(dtype), c)  # (C, 256), read-only
+    pairs = c if c % 2 else c // 2  # byte pairs per period of the channel pattern
+    if table.dtype.itemsize == 4 and pairs <= 4 and x.size % (2 * pairs) == 0 and x.size >= 1 << 16:
+        return _gather_byte_pairs(np.ascontiguousarray(x), table, pairs)
     flat = x.reshape(-1, c)
-    table = np.ascontiguousarray(lut.T)
-    return np.stack([table[j][flat[:, j]] for j in range(c)], axis=-1).reshape(x.shape)
+    out = np.empty(flat.shape, dtype=table.dtype)
+    for j in range(c):
+        # uint8 indices are always in 0..255: mode="clip" changes nothing but skips numpy's buffered check.
+        out[:, j] = np.take(table[j], flat[:, j], mode="clip")
+    return out.reshape(x.shape)
+
+
+def _gather_byte_pairs(x: np.ndarray, table: np.ndarray, pairs: int) -> np.ndarray:
+    """The table gather two bytes at a time: the flat uint8 data read as 16-bit values, each mapped to the
+    two 4-byte table entries of its two bytes (a 65536-entry table per position of the byte pair in the
+    channel pattern). Half the gathers, and the same values as the byte-wise gather."""
+    tables = _pair_tables(table, pairs)
+    src = x.reshape(-1).view("<u2").reshape(-1, pairs)
+    out = np.empty(x.shape, dtype=table.dtype)
+    dst = out.reshape(-1).view(np.uint64).reshape(-1, pairs)
+    for j in range(pairs):
+        dst[:, j] = np.take(tables[j], src[:, j], mode="clip")
+    return out
+
+
+_PAIR_CACHE: collections.OrderedDict[tuple, list[np.ndarray]] = collections.OrderedDict()
+_PAIR_CACHE_SIZE = 8  # each entry is pairs * 512 KiB
+
+
+def _pair_tables(table: np.ndarray, pairs: int) -> list[np.ndarray]:
+    """For pair position j: a (65536,) 8-byte table whose entry v holds (table[c0][v & 255], table[c1][v >> 8])
+    with c0, c1 = 2j mod C, 2j + 1 mod C (little-endian 16-bit reads: the first byte is the low one)."""
+    key = (table.dtype.str, table.shape, table.tobytes())
+    hit = _PAIR_CACHE.get(key)
+    if hit is not None:
+        _PAIR_CACHE.move_to_end(key)
+        return hit
+    c = table.shape[0]
+    v = np.arange(1 << 16)
+    lo, hi = v & 0xFF, v >> 8
+    out = []
+    for j in range(pairs):
+        t = np.empty((1 << 16, 2), dtype=table.dtype)
+        t[:, 0] = table[(2 * j) % c][lo]
+        t[:, 1] = table[(2 * j + 1) % c][hi]
+        t = t.view(np.uint64).reshape(-1)
+        t.flags.writeable = False
+        out.append(t)
+    _PAIR_CACHE[key] = out
+    if len(_PAIR_CACHE) > _PAIR_CACHE_SIZE:
+        _PAIR_CACHE.popitem(last=False)
+    return out
+
+
+_LUT_CACHE: collections.OrderedDict[tuple, np.ndarray] = collections.OrderedDict()
+_LUT_CACHE_SIZE = 64
+
+
+def _uint8_table(params: dict, norm_type: str, dtype: np.dtype, channels: int) -> np.ndarray:
+    """(C, 256) table of ``_direct`` over every uint8 value, cached by the parameter values (bounded LRU)."""
+    key = (
+        norm_type,
+        dtype.str,
+        channels,
+        tuple(
+            (k, v)
+            if isinstance(v, str) or v is None
+            else (k, np.shape(v), np.asarray(v).dtype.str, np.asarray(v).tobytes())
+            for k, v in sorted(params.items(), key=lambda kv: kv[0])
+        ),
+    )
+    table = _LUT_CACHE.get(key)
+    if table is not None:
+        _LUT_CACHE.move_to_end(key)
+        return table
+    values = np.broadcast_to(np.arange(256, dtype=np.uint8)[:, None], (256, channels))
+    table = np.ascontiguousarray(_direct(values, params, norm_type, dtype).T)
+    table.flags.writeable = False
+    _LUT_CACHE[key] = table
+    if len(_LUT_CACHE) > _LUT_CACHE_SIZE:
+        _LUT_CACHE.popitem(last=False)
+    return table
 
 
 def _direct(x: np.ndarray, params: dict, norm_type: str, dtype: Any) -> np.ndarray:
@@ -287,6 +365,10 @@ def _apply_one(
     if isinstance(params, str) and params == "ignore":
         return arr
     dims = np.asarray(norm_dim, dtype=np.int64)
+    if not inverse and 0 < dims.size == arr.shape[-1] and np.array_equal(dims, np.arange(dims.size)):
+        # Every dim, in order: ``new`` is already the whole result (no gather, copy and scatter).
+        new = normalize_array(arr, params, norm_type)
+        return new.astype(arr.dtype, copy=False) if arr.dtype.kind == "f" else new
     part = arr[..., dims]
     if inverse:
         out = arr.astype(np.float64, copy=True)

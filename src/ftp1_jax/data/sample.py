@@ -128,7 +128,7 @@ class _EpisodeView:
         self.dataset = dataset
         self.start, self.end = reader.episode_bounds(episode)
         self.keys = reader.keys
-        self.key_set = set(self.keys)
+        self.key_set = reader.key_set
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
 
     def loc(self, key: str | None = None, frames: Any = None) -> str:
@@ -155,7 +155,16 @@ class _EpisodeView:
         return out
 
     def frame(self, key: str, frame: int, *, check_finite: bool = True) -> np.ndarray:
-        return self.frames(key, np.array([frame]), lo=frame, hi=frame + 1, check_finite=check_finite)[0]
+        """``data/<key>`` at one absolute frame (from this sample's window of the key when it holds it)."""
+        cached = self._cache.get(key)
+        if cached is not None and cached[0] <= frame < cached[0] + len(cached[1]):
+            k = frame - cached[0]
+            out = cached[1][k : k + 1].copy()
+        else:
+            out = self.reader.read_range(key, frame, frame + 1)
+        if check_finite and out.dtype.kind == "f" and not np.all(np.isfinite(out)):
+            raise DataError(f"non-finite values: {self.loc(key, np.array([frame]))}")
+        return out[0]
 
 
 def _convert_pose_rep(mats: np.ndarray, base: np.ndarray, rep: str) -> np.ndarray:
@@ -289,7 +298,7 @@ def _side_block(
     if action_rep in ("relative", "mix"):
         hand_act = hand_act - hand_base
     if action_rep == "mix":
-        keep = np.isin(hand_idx, np.array([GRIPPER_HAND_SLOT], dtype=np.int32))
+        keep = hand_idx == GRIPPER_HAND_SLOT
         hand_act[:, keep] = hand_raw[:, keep]
     states[:, 16 + hand_idx] = hand_obs
     actions[:, 16 + hand_idx] = hand_act
@@ -353,6 +362,8 @@ def _resize_tactile_images(values: np.ndarray, view: _EpisodeView, key: str, t: 
             f"image tactile areas must be (H, W) or (H, W, 3), found {values.shape[2:]}: {view.loc(key, t)}"
         )
     s = TACTILE_IMAGE_SIZE
+    if values.shape[2:4] == (s, s):
+        return values  # already 224x224 (``values`` is a fresh array, so no copy is needed)
     out = np.empty((*values.shape[:2], s, s, 3), dtype=values.dtype)
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
@@ -495,9 +506,14 @@ def build_raw_sample(
         mask = np.concatenate([mask, np.repeat(mask[-1:], h - real, axis=0)], axis=0)
 
     if "sub_task_instruction" in view.key_set:
-        instr = [str(x) for x in view.frames("sub_task_instruction", action_idx, lo=lo, hi=hi)]
-        prompt = instr[0]
-        changed = np.nonzero(np.asarray(instr) != prompt)[0]
+        instr = view.frames("sub_task_instruction", action_idx, lo=lo, hi=hi)
+        if instr.dtype.kind == "U":  # numpy strings compare as their str values
+            prompt = str(instr[0])
+            changed = np.nonzero(instr != instr[0])[0]
+        else:
+            texts = [str(x) for x in instr]
+            prompt = texts[0]
+            changed = np.nonzero(np.asarray(texts) != prompt)[0]
         if changed.size:
             mask[int(changed[0]) :] = 0
     else:

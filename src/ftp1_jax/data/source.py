@@ -124,6 +124,9 @@ class DomainSource:
                     )
                 counter += 1
         self.num_episodes = counter
+        # (entry, sensor, type, per-frame shape) -> (affine, clip); stats are fixed, so this stays as small
+        # as the number of distinct image tactile entries of the domain.
+        self._affine_cache: dict[tuple, tuple[np.ndarray, float]] = {}
         self.index = np.concatenate(rows, 0) if rows else np.zeros((0, 4), dtype=np.int64)
 
     def __len__(self) -> int:
@@ -179,6 +182,19 @@ class DomainSource:
         return out
 
     def _affine(self, name: str, raw: RawSample) -> tuple[np.ndarray, float]:
+        key = (
+            name,
+            raw.tactile_sensor[name],
+            raw.tactile_type[name],
+            raw.tactile[name].shape[1:],
+            np.shape(raw.tactile_function_area[name]),
+        )
+        hit = self._affine_cache.get(key)
+        if hit is None:
+            hit = self._affine_cache[key] = self._compute_affine(name, raw)
+        return hit[0].copy(), hit[1]
+
+    def _compute_affine(self, name: str, raw: RawSample) -> tuple[np.ndarray, float]:
         probe = {
             "tactile": {name: raw.tactile[name]},
             "tactile_sensor": raw.tactile_sensor,

@@ -20,6 +20,7 @@ import math
 import os
 import pathlib
 import re
+import sys
 from typing import Any
 
 import numpy as np
@@ -71,6 +72,23 @@ class _ZarrArray:
         self._cache: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._cache_size = cache_chunks
         self._tail_chunks = tuple(0 for _ in self.shape[1:])
+        # Chunk file names as plain strings (pathlib joins cost more than the decode of a small chunk).
+        tail = "".join(self.separator + "0" for _ in self.shape[1:])
+        self._name_fmt = (
+            str(path).replace("{", "{{").replace("}", "}}")
+            + os.sep
+            + "{}"
+            + (tail if self.separator == "." else tail.replace("/", os.sep))
+        )
+        # Plain Blosc chunks are decoded into a reused buffer (an evicted cache entry) instead of a fresh
+        # allocation per chunk; the bytes are the same. list.pop / list.append are atomic, so Grain's read
+        # threads never share a spare buffer.
+        self._decode_into = (
+            self.dtype.kind in "biufc"
+            and not self._filters
+            and (self.compressor_config or {}).get("id") == "blosc"
+        )
+        self._spares: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return self.shape[0] if self.shape else 0
@@ -85,36 +103,70 @@ class _ZarrArray:
         if cached is not None:
             self._cache.move_to_end(index)
             return cached
-        file = self.chunk_file(index)
         try:
-            raw = file.read_bytes()
+            with open(self._name_fmt.format(index), "rb") as fh:
+                raw = fh.read()
         except FileNotFoundError as err:
             raise DataError(
                 f"missing chunk file (zarr would fill it with {self.fill_value!r}; refusing to invent data): "
-                f"{where(path=file)}, frames {index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}"
+                f"{where(path=self.chunk_file(index))}, frames {index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}"
             ) from err
         try:
-            buf: Any = self._compressor.decode(raw) if self._compressor else raw
-            for f in reversed(self._filters):
-                buf = f.decode(buf)
-            if self.dtype == object:
-                arr = np.asarray(buf, dtype=object).reshape(self.chunks)
-            elif isinstance(buf, np.ndarray):
-                arr = (
-                    np.ascontiguousarray(buf).reshape(-1).view(np.uint8).view(self.dtype).reshape(self.chunks)
-                )
-            else:
-                arr = np.frombuffer(buf, dtype=self.dtype).reshape(self.chunks)
+            arr = self._decode_blosc_into(raw) if self._decode_into else None
+            if arr is None:
+                arr = self._decode_general(raw)
         except Exception as err:
             codec = (self.compressor_config or {}).get("id", "none")
             raise DataError(
-                f"undecodable chunk ({codec}): {where(path=file)}, frames "
+                f"undecodable chunk ({codec}): {where(path=self.chunk_file(index))}, frames "
                 f"{index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}: {type(err).__name__}: {err}"
             ) from err
         self._cache[index] = arr
         if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
+            _, old = self._cache.popitem(last=False)
+            # Recycle only a buffer this reader allocated and nothing else still refers to (the two
+            # references are ``old`` and getrefcount's argument).
+            if (
+                self._decode_into
+                and old is not arr
+                and not self._spares
+                and old.flags.owndata
+                and old.flags.writeable
+                and sys.getrefcount(old) <= 2
+            ):
+                self._spares.append(old)
         return arr
+
+    def _decode_general(self, raw: bytes) -> np.ndarray:
+        buf: Any = self._compressor.decode(raw) if self._compressor else raw
+        for f in reversed(self._filters):
+            buf = f.decode(buf)
+        if self.dtype == object:
+            return np.asarray(buf, dtype=object).reshape(self.chunks)
+        if isinstance(buf, np.ndarray):
+            return np.ascontiguousarray(buf).reshape(-1).view(np.uint8).view(self.dtype).reshape(self.chunks)
+        return np.frombuffer(buf, dtype=self.dtype).reshape(self.chunks)
+
+    def _decode_blosc_into(self, raw: bytes) -> np.ndarray | None:
+        """Decode a plain Blosc chunk into the spare buffer (or a new one); None unless it decodes to exactly
+        one full chunk (the caller then takes the general path, which reports errors)."""
+        nbytes = self.dtype.itemsize * math.prod(self.chunks)
+        # Blosc header: bytes 4..7 hold the decoded size (little-endian); anything else takes the general path.
+        if len(raw) < 16 or int.from_bytes(raw[4:8], "little") != nbytes:
+            return None
+        try:
+            out = self._spares.pop()
+        except IndexError:
+            out = np.empty(self.chunks, dtype=self.dtype)
+        try:
+            res = self._compressor.decode(raw, out=out)
+        except Exception:
+            return None
+        if not (
+            isinstance(res, np.ndarray) and res.ctypes.data == out.ctypes.data and res.nbytes == out.nbytes
+        ):
+            return None  # a codec that did not decode in place
+        return out
 
     def read_range(self, start: int, stop: int) -> np.ndarray:
         """Frames [start, stop) as a fresh array of shape (stop - start, *shape[1:])."""
@@ -189,12 +241,19 @@ class ZarrEpisodeReader:
                     f"data array length {len(arr)} != episode_ends[-1] = {total}: {where(path=self.path, key=child)}"
                 )
             self._arrays[child] = arr
+        self._keys = tuple(self._arrays)
+        self._key_set = frozenset(self._arrays)
 
     # ----------------------------------------------------------------- metadata
     @property
     def keys(self) -> list[str]:
         """Data keys in directory-listing order (FTP-1 does not sort them either)."""
-        return list(self._arrays)
+        return list(self._keys)
+
+    @property
+    def key_set(self) -> frozenset[str]:
+        """The data keys as a set (fixed when the reader opens)."""
+        return self._key_set
 
     @property
     def num_episodes(self) -> int:
