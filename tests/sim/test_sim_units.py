@@ -194,6 +194,24 @@ def _priv(**kw):
     return p
 
 
+def test_grasp_load_randomisation_needs_touch(model_bits):
+    """lift_can and pull_out_key draw loads the default 8 N grip cannot always hold (see docs/sim.md)."""
+    m, ids, defaults = model_bits
+    for name, (lo, hi), (mlo, mhi) in (
+        ("lift_can", (0.2, 1.0), (0.3, 0.8)),
+        ("pull_out_key", (0.15, 0.9), (0.35, 0.7)),
+    ):
+        eps = [tasks.sample_episode(tasks.get_task(name), s, defaults, ids, m.nq) for s in range(40)]
+        mass = np.array([e.overrides["body_mass"][ids.obj_body] for e in eps])
+        mu = np.array([e.overrides["pair_friction"][ids.pad_pairs[0], 0] for e in eps])
+        assert lo <= mass.min() and mass.max() <= hi and mass.max() - mass.min() > 0.4 * (hi - lo), name
+        assert mlo <= mu.min() + 1e-6 and mu.max() <= mhi + 1e-6, name
+        # even statically, an 8 N grip on both pads cannot carry the weight of some episodes
+        assert np.mean(2 * mu * 8.0 < mass * 9.81) > 0.05, name
+    key = tasks.sample_episode(tasks.get_task("pull_out_key"), 0, defaults, ids, m.nq).info
+    assert key["obj_half"][1] >= 0.0054  # thick enough for the fingers to squeeze past 10 N
+
+
 def test_predicates_success_and_failure_reasons(model_bits):
     m, ids, defaults = model_bits
     t = tasks.get_task("insert_hole")

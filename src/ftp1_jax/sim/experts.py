@@ -21,6 +21,8 @@ FAST = 0.008  # m per control step
 SLOW = 0.002
 GRIP_FORCE = 8.0  # N, initial squeeze
 GRIP_FORCE_MAX = 22.0
+# N, pull_out_key (finger force limit 25 N; the finger travel caps a 12 mm key at 16-20 N)
+KEY_GRIP_MAX = 24.0
 CONTACT_N = 0.4  # N per pad for "touching"
 
 
@@ -191,16 +193,32 @@ class Expert:
 
     def _act_pull_out_key(self, m, priv, info):
         if m["phase"] in ("approach", "descend", "close", "squeeze"):
-            m.setdefault("pad_z", self._top_pad_z(info, priv, 0.001))
+            # 5 mm below the top: room for the key to slip a little while the grip rises
+            m.setdefault("pad_z", self._top_pad_z(info, priv, 0.005))
             tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
             if done:
                 m["phase"] = "pull"
             return tgt, op
         tgt = m["target"]
-        self._watch_slip(m, priv)
-        goal = np.array([tgt[0], tgt[1], tgt[2] + 0.003])
-        if priv["obj_pos"][2] < 0.11:
-            tgt, _ = _toward(tgt, goal, 0.003)
+        v = 0.003
+        if self.reactive:
+            # feel the extraction load: pull slowly until the key follows; on any slip between the pads (1 mm)
+            # squeeze harder and hold the wrist for a few steps so the key is not dragged while it slides
+            rel = float(priv["obj_pos"][2] - priv["wrist_pos"][2])
+            base = m.setdefault("rel_z", rel)
+            m.setdefault("key_z0", float(priv["obj_pos"][2]))
+            if base - rel > 0.001 and m["grip"] < KEY_GRIP_MAX:
+                m["grip"] = min(m["grip"] + 3.0, KEY_GRIP_MAX)
+                m["rel_z"] = rel
+                m["hold"] = 3
+            if m.get("hold", 0) > 0:
+                m["hold"] -= 1
+                v = 0.0
+            elif float(priv["obj_pos"][2]) - m["key_z0"] < 0.01:
+                v = 0.0015
+        goal = np.array([tgt[0], tgt[1], tgt[2] + v])
+        if priv["obj_pos"][2] < 0.11 and v > 0:
+            tgt, _ = _toward(tgt, goal, v)
         m["target"] = tgt
         return tgt, self._grip_cmd(m)
 

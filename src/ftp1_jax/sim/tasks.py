@@ -173,16 +173,32 @@ def _insert_check(xy_tol: float, depth: float, cos_min: float, slip_max: float):
 
 
 def _key_sample(rng: np.random.Generator, ep: Episode, ids: scene.SceneIds) -> None:
-    half = np.array([0.011, 0.0035, 0.032]) * rng.uniform(0.9, 1.1, 3)
+    # 12 mm thick (a key with a moulded head): the fingers close to 0 mm at most, so the grip on a 7 mm key
+    # saturated near 10 N; 12 mm (+-10 %) leaves room to squeeze to 16-20 N
+    half = np.array([0.011, 0.006, 0.032]) * rng.uniform(0.9, 1.1, 3)
     slot = np.array([rng.uniform(-0.05, 0.08), rng.uniform(-0.06, 0.06)])
     c = rng.uniform(0.0003, 0.0008)
-    _set_object(ep, ids, (slot[0], slot[1], half[2]), half, rng.uniform(0.05, 0.12), (0.85, 0.7, 0.2, 1))
+    # The force needed to draw the key (lock detent + slot friction, 1.5-9 N) is invisible to a camera. The
+    # shared scene has no spring, so it is modelled as the key's effective mass (0.15-0.9 kg); with a
+    # randomised pad-key friction (0.35-0.7, polished metal) the default 8 N grip holds only part of the
+    # keys, so the grip must be raised until the key stops slipping between the pads (felt by touch).
+    mass = rng.uniform(0.15, 0.9)
+    _set_object(ep, ids, (slot[0], slot[1], half[2]), half, mass, (0.85, 0.7, 0.2, 1))
     _hole_walls(ep, ids, slot, half[:2] + c, 0.03, (0.3, 0.3, 0.32, 1))
     mu = rng.uniform(1.5, 2.0)  # high friction in the slot, as UniVTAC's key
     _pair_friction(ep, ids.obj_pairs, mu)
+    pad_mu = rng.uniform(0.35, 0.7)
+    _pair_friction(ep, ids.pad_pairs, pad_mu)
     _set_gripper(ep, ids, (rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05), 0.2))
     ep.instruction = "pull the key out of the slot."
-    ep.info.update(obj_half=half, slot=slot, slot_estimate=slot + rng.uniform(-0.003, 0.003, 2), friction=mu)
+    ep.info.update(
+        obj_half=half,
+        slot=slot,
+        slot_estimate=slot + rng.uniform(-0.003, 0.003, 2),
+        friction=mu,
+        pad_friction=pad_mu,
+        mass=float(mass),
+    )
 
 
 def _key_check(info: dict, priv: dict, acc: dict) -> tuple[str, str]:
@@ -203,8 +219,11 @@ def _can_sample(rng: np.random.Generator, ep: Episode, ids: scene.SceneIds) -> N
     w = float(rng.choice([0.02, 0.025, 0.03]))  # can widths 4 / 5 / 6 cm
     half = np.array([w, w, rng.uniform(0.045, 0.06)])
     pos = (rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), half[2])
-    _set_object(ep, ids, pos, half, rng.uniform(0.15, 0.4), (0.75, 0.15, 0.15, 1))
-    mu = rng.uniform(0.5, 1.0)
+    # Mass (empty to full, 0.2-1.0 kg) and pad friction (0.3-0.8, a wet or oily can) are what a camera cannot
+    # see: the default 8 N grip holds only part of them, so the grip must be raised until the can stops
+    # slipping in the hand (felt by the pads / F-T), up to 22 N.
+    _set_object(ep, ids, pos, half, rng.uniform(0.2, 1.0), (0.75, 0.15, 0.15, 1))
+    mu = rng.uniform(0.3, 0.8)
     _pair_friction(ep, ids.pad_pairs, mu)
     _set_gripper(ep, ids, (rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.22))
     ep.instruction = "lift the can."
