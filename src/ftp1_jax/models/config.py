@@ -13,13 +13,13 @@ Variants are the same code with different parts switched on:
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import pathlib
-import tomllib
 from typing import Any
 
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
+from ftp1_jax.shared.presets import load_preset
+from ftp1_jax.shared.presets import preset_names
 
 VARIANTS = ("pi0", "pi05", "ftp1", "tactile_vla")
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "models"
@@ -189,19 +189,9 @@ class ModelConfig:
 
 
 def model_config_names() -> list[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+    return preset_names(CONFIG_DIR)
 
 
 def get_model_config(name: str) -> ModelConfig:
     """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``)."""
-    path = CONFIG_DIR / f"{name}.toml"
-    if not path.exists():
-        names = model_config_names()
-        hint = difflib.get_close_matches(name, names, n=1)
-        raise ValueError(
-            f"no model config named {name!r} in {CONFIG_DIR}"
-            + (f"; did you mean {hint[0]!r}?" if hint else "")
-            + f" Known: {names}"
-        )
-    with path.open("rb") as f:
-        return ModelConfig.from_dict(tomllib.load(f))
+    return ModelConfig.from_dict(load_preset(CONFIG_DIR, name, "model config"))

@@ -22,15 +22,15 @@ returns exactly what the model (and FTP-1's ``FTP1InferenceWrapper``) outputs af
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import pathlib
-import tomllib
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from ftp1_jax.embodiment import unified
+from ftp1_jax.shared.presets import load_preset
+from ftp1_jax.shared.presets import preset_names
 
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "robots"
 UNIFIED_DIM = unified.ACTION_DIM
@@ -184,7 +184,7 @@ IDENTITY = RobotLayout("identity")
 
 def robot_names() -> list[str]:
     """Names of the layouts in ``configs/robots/`` (plus ``identity``)."""
-    return sorted({"identity", *(p.stem for p in CONFIG_DIR.glob("*.toml"))})
+    return sorted({"identity", *preset_names(CONFIG_DIR)})
 
 
 def get_robot_layout(name: str | RobotLayout | Mapping[str, Any] | None) -> RobotLayout:
@@ -195,19 +195,9 @@ def get_robot_layout(name: str | RobotLayout | Mapping[str, Any] | None) -> Robo
         return name
     if isinstance(name, Mapping):
         return RobotLayout.from_dict(name)
-    path = CONFIG_DIR / f"{name}.toml"
-    if not path.is_file():
-        names = robot_names()
-        hint = difflib.get_close_matches(name, names, n=1)
-        raise ValueError(
-            f"no robot layout named {name!r} in {CONFIG_DIR}"
-            + (f"; did you mean {hint[0]!r}?" if hint else "")
-            + f"; known: {names}"
-        )
-    with path.open("rb") as f:
-        data = tomllib.load(f)
+    data = load_preset(CONFIG_DIR, name, "robot layout")
     data.setdefault("name", name)
-    return RobotLayout.from_dict(data, where=str(path))
+    return RobotLayout.from_dict(data, where=str(CONFIG_DIR / f"{name}.toml"))
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -48,29 +48,24 @@ def hold_actions(obs: dict[str, Any], state_key: str, action_horizon: int, actio
     return out
 
 
-class EchoPolicy:
-    """Deterministic stand-in: hold-still actions from the state; optionally echoes the observation back."""
+class _HoldPolicy:
+    """What both stand-ins share: the input spec, the state key and the chunk shape."""
+
+    name = "hold"
 
     def __init__(
-        self,
-        input_spec: PolicyInputSpec | None = None,
-        *,
-        state_key: str = "state",
-        action_horizon: int = ACTION_HORIZON,
-        action_dim: int = ACTION_DIM,
-        echo_inputs: bool = True,
+        self, input_spec: PolicyInputSpec | None, state_key: str, action_horizon: int, action_dim: int
     ):
         self._spec = builtin_input_spec(state_key, action_dim) if input_spec is None else input_spec
         self._state_key = state_key
         self._horizon = action_horizon
         self._dim = action_dim
-        self._echo = echo_inputs
 
     @property
     def metadata(self) -> dict:
         """Names the policy and its chunk shape."""
         return {
-            "policy": "echo",
+            "policy": self.name,
             "action_horizon": self._horizon,
             "action_dim": self._dim,
             "needs_images": False,
@@ -81,16 +76,39 @@ class EchoPolicy:
         """The accepted observation."""
         return self._spec
 
+    def _hold(self, obs: dict) -> np.ndarray:
+        return hold_actions(obs, self._state_key, self._horizon, self._dim)
+
+
+class EchoPolicy(_HoldPolicy):
+    """Deterministic stand-in: hold-still actions from the state; optionally echoes the observation back."""
+
+    name = "echo"
+
+    def __init__(
+        self,
+        input_spec: PolicyInputSpec | None = None,
+        *,
+        state_key: str = "state",
+        action_horizon: int = ACTION_HORIZON,
+        action_dim: int = ACTION_DIM,
+        echo_inputs: bool = True,
+    ):
+        super().__init__(input_spec, state_key, action_horizon, action_dim)
+        self._echo = echo_inputs
+
     def infer(self, obs: dict) -> dict:
         """``{"actions": hold chunk}`` plus ``"observation": obs`` when echoing."""
-        out: dict[str, Any] = {"actions": hold_actions(obs, self._state_key, self._horizon, self._dim)}
+        out: dict[str, Any] = {"actions": self._hold(obs)}
         if self._echo:
             out["observation"] = obs
         return out
 
 
-class RandomPolicy:
+class RandomPolicy(_HoldPolicy):
     """Random stand-in: the current state plus N(0, scale²) noise per action entry (seeded, own generator)."""
+
+    name = "random"
 
     def __init__(
         self,
@@ -102,10 +120,7 @@ class RandomPolicy:
         scale: float = 0.01,
         seed: int = 0,
     ):
-        self._spec = builtin_input_spec(state_key, action_dim) if input_spec is None else input_spec
-        self._state_key = state_key
-        self._horizon = action_horizon
-        self._dim = action_dim
+        super().__init__(input_spec, state_key, action_horizon, action_dim)
         self._scale = float(scale)
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()  # np.random.Generator is not thread-safe
@@ -113,22 +128,11 @@ class RandomPolicy:
     @property
     def metadata(self) -> dict:
         """Names the policy, its chunk shape and noise scale."""
-        return {
-            "policy": "random",
-            "action_horizon": self._horizon,
-            "action_dim": self._dim,
-            "scale": self._scale,
-            "needs_images": False,
-        }
-
-    @property
-    def input_spec(self) -> PolicyInputSpec:
-        """The accepted observation."""
-        return self._spec
+        return {**super().metadata, "scale": self._scale}
 
     def infer(self, obs: dict) -> dict:
         """``{"actions": state + noise}``."""
-        base = hold_actions(obs, self._state_key, self._horizon, self._dim)
+        base = self._hold(obs)
         with self._lock:
             noise = self._rng.standard_normal(base.shape, dtype=np.float32)
         return {"actions": base + np.float32(self._scale) * noise}
