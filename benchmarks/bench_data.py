@@ -10,7 +10,7 @@ right arm + gripper, horizon 32. The process is pinned to one core. Reported, fo
   touches;
 - loader: ``DomainSource[i]`` (file read + decode + 120-D state/actions + masks + tactile resize +
   normalisation) on the same random indices, with image tactile normalised to float32 on the CPU
-  (``host``) or left uint8 for the accelerator (``tactile_images_on_device``, ``device``);
+  (``host``) or left uint8 for the accelerator (``tactile_images_on_device``, the trainer's default);
 - overhead = loader / raw - 1, and samples/s = 1 / loader time.
 
 Raw decode and both modes run interleaved sample by sample (so load from other processes hits all three

@@ -52,7 +52,11 @@ def test_batches_hold_one_domain_and_documented_keys(sources, toy_config):
         for k in tac:
             name = k.split("/", 1)[1]
             assert b[f"tactile_area/{name}"].dtype == np.int32 and b[f"tactile_present/{name}"].all()
-            assert b[k].dtype == np.float32 and np.all(np.abs(b[k]) <= 10)
+            if f"tactile_affine/{name}" in b:  # image tactile, normalised on the accelerator (default)
+                assert b[k].dtype == np.uint8 and b[f"tactile_affine/{name}"].shape == (3, 2, 3)
+                assert b[f"tactile_clip/{name}"].shape == (3,)
+            else:
+                assert b[k].dtype == np.float32 and np.all(np.abs(b[k]) <= 10)
         cams = [k for k in b if k.startswith("images/")]
         assert cams and all(b[k].shape == (3, 224, 224, 3) and b[k].dtype == np.uint8 for k in cams)
         left = [k for k in b if k.startswith("tactile_area/left")]
@@ -137,7 +141,7 @@ def test_make_iterator_from_config(toy_config):
 def test_tactile_images_on_device_affine_matches_host(toy_config):
     import dataclasses
 
-    host = make_sources(toy_config, load_images=False)[0]
+    host = make_sources(dataclasses.replace(toy_config, tactile_images_on_device=False), load_images=False)[0]
     dev = make_sources(dataclasses.replace(toy_config, tactile_images_on_device=True), load_images=False)[0]
     a, b = host[3], dev[3]
     key = "right_tactile_gripper"
@@ -197,3 +201,51 @@ def test_threaded_read_ahead_gives_the_same_batches(light_sources):
         assert [x["data_index"].tolist() for x in a] == [x["data_index"].tolist() for x in b]
         np.testing.assert_array_equal(a[0]["actions"], b[0]["actions"])
     assert threaded.get_state() == plain.get_state()
+
+
+def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
+    """The trainer batch with uint8 image tactile + affine feeds the model the host-normalised values."""
+    import dataclasses
+
+    import jax
+
+    from ftp1_jax.models.batch import observation_from_batch
+    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.models.config import get_model_config
+    from ftp1_jax.training.data_iface import BatchLayout
+
+    layout = BatchLayout(
+        num_devices=2, num_local_devices=2, local_batch_size=2, process_index=0, process_count=1, seed=4
+    )
+    dev_config = dataclasses.replace(toy_config, tactile_images_on_device=True)
+    host_it = dataclasses.replace(toy_config, tactile_images_on_device=False).make_train_iterator(layout)
+    dev_it = dev_config.make_train_iterator(layout)
+    cfg = get_model_config("ftp1_debug").replace(
+        tactile_sensors=(
+            TactileSensorConfig("GelSightMini", "image", (224, 224, 3)),
+            TactileSensorConfig("ATI-Mini45", "state", (6,)),
+            TactileSensorConfig("XelaUSkin", "matrix", (4, 4, 3)),
+        )
+    )
+    key = "GelSightMini_image_224_224_3"
+    checked_gripper = False
+    for _ in range(4):
+        host, dev = next(host_it), next(dev_it)
+        np.testing.assert_array_equal(host["data_index"], dev["data_index"])
+        assert dev[f"tactile/{key}"].dtype == np.uint8 and host[f"tactile/{key}"].dtype == np.float32
+        extras = {
+            "tokenized_prompt": np.zeros((4, 8), np.int32),
+            "tokenized_prompt_mask": np.ones((4, 8), bool),
+        }
+        to_obs = jax.jit(lambda b: observation_from_batch(b, cfg)[0].tactile)
+        numeric = lambda b: {k: v for k, v in b.items() if np.asarray(v).dtype.kind in "biuf"}  # noqa: E731
+        got = to_obs({**numeric(dev), **extras})
+        want = to_obs({**numeric(host), **extras})
+        for k in want:
+            np.testing.assert_allclose(np.asarray(got[k].values), np.asarray(want[k].values), atol=1e-5)
+            np.testing.assert_array_equal(np.asarray(got[k].areas), np.asarray(want[k].areas))
+        rows = np.asarray(host[f"tactile_present/{key}"])
+        if rows.any():
+            checked_gripper = True
+            assert np.abs(np.asarray(want[key].values)[rows]).max() > 0.1  # real normalised images compared
+    assert checked_gripper

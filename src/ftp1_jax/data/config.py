@@ -82,7 +82,7 @@ class DataConfig:
     norm_stats_dir: str = ""
     val_ratio: float = 0.0
     seed: int = 42
-    tactile_images_on_device: bool = False
+    tactile_images_on_device: bool = True
     num_read_threads: int = 0
     prefetch: int = 2
 

@@ -5,6 +5,11 @@ The trainer's batch (``docs/data.md``, "the trainer's form") is a flat dict of a
 ``tactile/<K>`` (R, T, N_K, *D) + ``tactile_area/<K>`` (R, N_K, -1 = padding) + ``tactile_present/<K>`` (R,) per
 tokenizer key K, and the prompt as ``tokenized_prompt`` / ``tokenized_prompt_mask`` (R, L), which
 ``tokenize_batch`` adds on the host from the ``prompt`` strings.
+
+Image tactile may arrive as raw uint8 (the loader's ``tactile_images_on_device`` mode, the default for
+training) with ``tactile_affine/<K>`` (R, 2, C) and ``tactile_clip/<K>`` (R,): the normalisation
+``clip(x * scale + offset, -clip, clip)`` then runs here, inside the jitted step, and padded area slots
+stay zero exactly as the host-normalised batch has them.
 """
 
 from __future__ import annotations
@@ -46,10 +51,15 @@ def observation_from_batch(
             if values.shape[1] != 1:
                 raise ValueError(f"tactile/{k}: tactile history T={values.shape[1]} > 1 is not supported")
             values = values[:, 0]
+        areas = batch[f"tactile_area/{k}"].astype(jnp.int32)
+        if f"tactile_affine/{k}" in batch:
+            values = normalize_tactile_on_device(
+                values, batch[f"tactile_affine/{k}"], batch[f"tactile_clip/{k}"], areas
+            )
         groups[k] = TactileGroup(
             k,
             values.astype(jnp.float32),
-            batch[f"tactile_area/{k}"].astype(jnp.int32),
+            areas,
             batch[f"tactile_present/{k}"].astype(bool),
         )
     obs = Observation(
@@ -61,6 +71,28 @@ def observation_from_batch(
         tactile=groups,
     )
     return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
+
+
+def normalize_tactile_on_device(
+    values: jax.Array, affine: jax.Array, clip: jax.Array, areas: jax.Array
+) -> jax.Array:
+    """uint8 image tactile (R, N, H, W, C) -> float32 ``clip(x * scale + offset, -clip, clip)``.
+
+    affine: (R, 2, C) per-row (scale, offset); clip: (R,); areas: (R, N), -1 marks a padded slot, which
+    stays 0 (as on the host). Equal to the loader's host normalisation within float32 rounding (1e-5).
+    """
+    if affine.ndim != 3 or affine.shape[1] != 2 or affine.shape[-1] != values.shape[-1]:
+        raise ValueError(
+            f"tactile_affine: expected (R, 2, C={values.shape[-1]}) for values {values.shape}, "
+            f"found {affine.shape}"
+        )
+    extra = (1,) * (values.ndim - 2)  # N and the per-area dims before C
+    scale = affine[:, 0].reshape(affine.shape[0], *extra, -1)
+    offset = affine[:, 1].reshape(affine.shape[0], *extra, -1)
+    bound = clip.astype(jnp.float32).reshape(-1, *(1,) * (values.ndim - 1))
+    normed = jnp.clip(values.astype(jnp.float32) * scale + offset, -bound, bound)
+    valid = (areas >= 0).reshape(*areas.shape, *(1,) * (values.ndim - 2))
+    return jnp.where(valid, normed, 0.0)
 
 
 def batch_loss(model, rng: jax.Array, batch: Mapping[str, Any]) -> jax.Array:
