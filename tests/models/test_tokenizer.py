@@ -72,6 +72,30 @@ def test_pi05_format_with_discrete_state(sp_model):
     assert text.rstrip() == "Task: wipe board, State: 0 64 128 255 255;\nAction:"
 
 
+def test_trainer_batches_carry_the_discrete_state_like_the_policy(sp_model):
+    """pi0.5 (discrete_state_input): training prompts hold each row's state, as Policy's prompts do."""
+    from ftp1_jax.models.batch import TokenizingIterator
+    from ftp1_jax.models.batch import tokenize_batch
+
+    tok = PaligemmaTokenizer(sp_model, max_len=64)
+    state = np.array([[[-1.0, 0.0, 0.999]], [[0.5, -0.5, 1.0]]], np.float32)  # (R, T, D)
+    batch = {"prompt": np.array(["wipe board", "pick up the cube"]), "state": state}
+    on = tokenize_batch(batch, tok, discrete_state=True)
+    off = tokenize_batch(batch, tok)
+    for r in range(2):
+        want = tok.tokenize(str(batch["prompt"][r]), state[r].reshape(-1))  # Policy._prompt's call
+        np.testing.assert_array_equal(on["tokenized_prompt"][r], want[0])
+        np.testing.assert_array_equal(on["tokenized_prompt_mask"][r], want[1])
+    assert tok.detokenize(on["tokenized_prompt"][1], on["tokenized_prompt_mask"][1]).rstrip() == (
+        "Task: pick up the cube, State: 192 64 255;\nAction:"
+    )
+    assert not np.array_equal(on["tokenized_prompt"], off["tokenized_prompt"])
+    it = TokenizingIterator(iter([batch]), tok, discrete_state=True)
+    np.testing.assert_array_equal(next(it)["tokenized_prompt"], on["tokenized_prompt"])
+    with pytest.raises(KeyError, match="state"):
+        tokenize_batch({"prompt": batch["prompt"]}, tok, discrete_state=True)
+
+
 def test_truncation_and_missing_model(sp_model, tmp_path):
     tok = PaligemmaTokenizer(sp_model, max_len=4)
     ids, mask = tok.tokenize("pick up the red cube insert the peg")

@@ -142,13 +142,26 @@ def make_tokenizer(cfg: ModelConfig, tokenizer_path: str | None = None):
     return ByteTokenizer(cfg.vocab_size, cfg.token_len)
 
 
-def tokenize_batch(batch: dict[str, np.ndarray], tokenizer) -> dict[str, np.ndarray]:
-    """Host step: ``prompt`` strings (R,) -> ``tokenized_prompt`` (R, L) int32 and ``tokenized_prompt_mask`` (R, L)."""
+def tokenize_batch(
+    batch: dict[str, np.ndarray], tokenizer, *, discrete_state: bool = False
+) -> dict[str, np.ndarray]:
+    """Host step: ``prompt`` strings (R,) -> ``tokenized_prompt`` (R, L) int32 and ``tokenized_prompt_mask`` (R, L).
+
+    With ``discrete_state`` (pi0.5's ``discrete_state_input``) each row's normalised ``state`` (R, T, 120),
+    flattened, is discretised into the prompt exactly as ``Policy`` does at inference.
+    """
     if "tokenized_prompt" in batch:
         return batch
     if "prompt" not in batch:
         raise KeyError(f"batch has neither 'prompt' nor 'tokenized_prompt'; keys: {sorted(batch)}")
-    pairs = [tokenizer.tokenize(str(p)) for p in np.asarray(batch["prompt"]).reshape(-1)]
+    prompts = np.asarray(batch["prompt"]).reshape(-1)
+    if discrete_state:
+        if "state" not in batch:
+            raise KeyError(f"discrete_state: batch has no 'state'; keys: {sorted(batch)}")
+        states = np.asarray(batch["state"]).reshape(len(prompts), -1)
+        pairs = [tokenizer.tokenize(str(p), s) for p, s in zip(prompts, states, strict=True)]
+    else:
+        pairs = [tokenizer.tokenize(str(p)) for p in prompts]
     out = dict(batch)
     out["tokenized_prompt"] = np.stack([p[0] for p in pairs])
     out["tokenized_prompt_mask"] = np.stack([p[1] for p in pairs])
@@ -166,15 +179,16 @@ class TokenizingIterator:
     Passes ``get_state`` / ``set_state`` / ``domain_names`` / ``norm_stats`` through to the wrapped iterator.
     """
 
-    def __init__(self, iterator, tokenizer):
+    def __init__(self, iterator, tokenizer, *, discrete_state: bool = False):
         self._it = iterator
         self._tokenizer = tokenizer
+        self._discrete_state = discrete_state
 
     def __iter__(self):
         return self
 
     def __next__(self) -> dict[str, np.ndarray]:
-        return tokenize_batch(next(self._it), self._tokenizer)
+        return tokenize_batch(next(self._it), self._tokenizer, discrete_state=self._discrete_state)
 
     def get_state(self):
         return self._it.get_state()

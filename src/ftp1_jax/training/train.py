@@ -112,7 +112,8 @@ def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
             "model.tokenizer_path is empty, but this model's vocabulary is PaliGemma's: set "
             "--model.tokenizer_path=/path/to/paligemma_tokenizer.model. " + TOY_HINT
         )
-    return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer)
+    discrete = config.model.use_discrete_state  # pi0.5: the state goes into the prompt, as at inference
+    return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer, discrete_state=discrete)
 
 
 def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
