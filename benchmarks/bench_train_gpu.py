@@ -2,7 +2,8 @@
 AdamW with untouched-parameter skipping, bf16 compute copy of float32 master weights).
 
     python benchmarks/bench_train_gpu.py [--config ftp1_pretrain_small] [--batch 16] [--attention cudnn]
-        [--remat nothing_saveable|dots_with_no_batch_dims_saveable] [--iters 20] [--tiny]
+        [--remat nothing_saveable|dots_with_no_batch_dims_saveable] [--mu-dtype float32|bfloat16]
+        [--iters 20] [--tiny]
 
 Configuration (issue 8): released FTP-1 size (gemma_small tactile expert), random weights, per-GPU batch 16 of
 2 cameras 224×224, a prompt at max_token_len, a 120-D state, a GelSight-Mini-like sensor with 2 pads of 224×224×3 in
@@ -67,6 +68,7 @@ def main() -> None:
     parser.add_argument("--attention", default="cudnn", choices=["einsum", "xla", "cudnn"])
     parser.add_argument("--remat", default="nothing_saveable")
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--mu-dtype", default="float32", choices=["float32", "bfloat16"])
     parser.add_argument("--tiny", action="store_true")
     args = parser.parse_args()
 
@@ -89,6 +91,7 @@ def main() -> None:
         cfg,
         model=model_cfg,
         batch_size=args.batch * n,
+        optimizer=dataclasses.replace(cfg.optimizer, mu_dtype=args.mu_dtype),
         sharding=dataclasses.replace(cfg.sharding, fsdp=n, compute_dtype=model_cfg.dtype),
     )
     mesh = sharding.make_mesh(cfg.sharding)
@@ -131,6 +134,7 @@ def main() -> None:
                 "per_device_batch": args.batch,
                 "attention": model_cfg.attention_impl,
                 "remat": args.remat,
+                "mu_dtype": args.mu_dtype,
                 "init_s": round(init_s, 1),
                 "compile_s": round(compile_s, 1),
                 "median_ms": round(med, 1),

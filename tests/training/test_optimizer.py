@@ -66,6 +66,38 @@ def test_matches_optax_adamw_with_clipping_when_everything_is_touched():
     assert int(s["step"]) == 4 and int(s["count"]["a"]["w"]) == 4
 
 
+def test_bfloat16_first_moment_matches_optax_mu_dtype():
+    """mu_dtype="bfloat16" stores mu as optax's adamw(mu_dtype=bfloat16) does; nu and the update stay f32."""
+    sched = _optimizer.make_schedule(SCHED, 10)
+    params = _params()
+    cfg = OptimizerConfig(weight_decay=0.01, clip_global_norm=0.5, mu_dtype="bfloat16")
+    tx = _optimizer.adamw(cfg, sched, jax.tree.map(lambda _: True, params))
+    ref = optax.chain(
+        optax.clip_by_global_norm(cfg.clip_global_norm),
+        optax.adamw(
+            sched, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay, mu_dtype=jnp.bfloat16
+        ),
+    )
+    p, s, rp, rs = params, tx.init(params), params, ref.init(params)
+    touched = jax.tree.map(lambda _: jnp.asarray(True), params)
+    for i in range(4):
+        u, s = tx.update(_grads(i), s, p, touched=touched)
+        p = _optimizer.apply_updates(p, u, touched)
+        ru, rs = ref.update(_grads(i), rs, rp)
+        rp = optax.apply_updates(rp, ru)
+    assert s["mu"]["b"].dtype == jnp.bfloat16 and s["nu"]["b"].dtype == jnp.float32
+    assert p["b"].dtype == jnp.float32
+    # Equal up to the last bf16 bit (float32 rounding order differs before the cast; 2**-7 relative).
+    mu, ref_mu = (np.asarray(x, np.float32) for x in (s["mu"]["b"], rs[1][0].mu["b"]))
+    np.testing.assert_allclose(mu, ref_mu, rtol=2**-6)
+    # The parameter change over 4 steps agrees to ~1 % (both round mu to bf16, at different points).
+    for x, y, x0 in zip(jax.tree.leaves(p), jax.tree.leaves(rp), jax.tree.leaves(params)):
+        dx, dy = np.asarray(x) - np.asarray(x0), np.asarray(y) - np.asarray(x0)
+        np.testing.assert_allclose(dx, dy, atol=0.02 * np.abs(dy).max())
+    with pytest.raises(ValueError, match="mu_dtype"):
+        _optimizer.adamw(OptimizerConfig(mu_dtype="float16"), sched, {})
+
+
 def test_untouched_leaves_keep_value_state_and_own_step_count():
     sched = _optimizer.make_schedule(ScheduleConfig(warmup_steps=0, peak_lr=1e-2, decay_lr=1e-2), 10)
     params = _params()

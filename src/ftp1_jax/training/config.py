@@ -48,6 +48,9 @@ class OptimizerConfig:
     no_weight_decay: tuple[str, ...] = ()
     # None disables the EMA copy of the trainable parameters.
     ema_decay: float | None = None
+    # Storage dtype of Adam's first moment (as optax's mu_dtype): "bfloat16" saves 2 bytes a parameter
+    # (7.3 GB for the full FTP-1); the update itself is computed in float32. The second moment stays float32.
+    mu_dtype: str = "float32"
 
 
 @dataclasses.dataclass(frozen=True)

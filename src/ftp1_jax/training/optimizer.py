@@ -9,7 +9,7 @@
 - The learning rate follows the global step: linear warmup, then cosine decay to the final lr.
 
 State (a plain dict, so checkpoints stay portable): {"step": int32[], "count": int32[] per leaf,
-"mu": f32 like params, "nu": f32 like params}.
+"mu": like params in ``OptimizerConfig.mu_dtype`` (float32 unless set), "nu": f32 like params}.
 """
 
 from __future__ import annotations
@@ -60,13 +60,16 @@ def adamw(
 ) -> optax.GradientTransformationExtraArgs:
     """Clip + AdamW; `update(grads, state, params, touched=tree of bool[])` returns updates to add."""
 
+    mu_dtype = jnp.dtype(cfg.mu_dtype)
+    if mu_dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16)):
+        raise ValueError(f"optimizer.mu_dtype must be 'float32' or 'bfloat16', found {cfg.mu_dtype!r}")
+
     def init(params: Any) -> dict[str, Any]:
-        zeros = jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params)
         return {
             "step": jnp.zeros((), jnp.int32),
             "count": jax.tree.map(lambda _: jnp.zeros((), jnp.int32), params),
-            "mu": zeros,
-            "nu": jax.tree.map(jnp.copy, zeros),
+            "mu": jax.tree.map(lambda p: jnp.zeros(p.shape, mu_dtype), params),
+            "nu": jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params),
         }
 
     def update(
@@ -83,7 +86,7 @@ def adamw(
         def leaf(g, p, mu, nu, count, used, decay):
             g = g.astype(jnp.float32) * scale
             new_count = count + used.astype(jnp.int32)
-            new_mu = cfg.b1 * mu + (1.0 - cfg.b1) * g
+            new_mu = cfg.b1 * mu.astype(jnp.float32) + (1.0 - cfg.b1) * g
             new_nu = cfg.b2 * nu + (1.0 - cfg.b2) * jnp.square(g)
             c = jnp.maximum(new_count, 1).astype(jnp.float32)
             mu_hat = new_mu / (1.0 - cfg.b1**c)
@@ -94,7 +97,7 @@ def adamw(
             upd = (-lr * step).astype(p.dtype)
             return (
                 jnp.where(used, upd, jnp.zeros_like(upd)),
-                jnp.where(used, new_mu, mu),
+                jnp.where(used, new_mu.astype(mu.dtype), mu),
                 jnp.where(used, new_nu, nu),
                 new_count,
             )
