@@ -29,7 +29,6 @@ from flax import nnx
 
 from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.safetensors_io import read_safetensors_header
-from ftp1_jax.conversion.t3 import ConversionError
 from ftp1_jax.conversion.t3 import Rule
 from ftp1_jax.conversion.t3 import abstract_params
 from ftp1_jax.conversion.t3 import block_depth
@@ -39,6 +38,7 @@ from ftp1_jax.conversion.t3 import module_from_params
 from ftp1_jax.conversion.t3 import t3_encoder_rules
 from ftp1_jax.conversion.t3 import t3_trunk_rules
 from ftp1_jax.conversion.t3 import unflatten_pure
+from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.models.tactile import StateEncoder
 from ftp1_jax.models.tactile import TactileBankConfig
 from ftp1_jax.models.tactile import TactileEncoderBank

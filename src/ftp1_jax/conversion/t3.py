@@ -2,9 +2,10 @@
 
 A T3 checkpoint directory holds ``encoders/<sensor>.pth`` (``ViTEncoder.state_dict()``) and ``trunk.pth``
 (``TransformerTrunk.state_dict()``), plus ``decoders/`` that we do not convert (reported as skipped).
-Completeness rule (shared with :mod:`ftp1_jax.conversion.ftp1_tactile`): every target leaf is filled
-exactly once, every source key is used or reported as skipped, and a missing key, an unexpected key or
-a shape mismatch raises :class:`ConversionError` naming the file, the key, the expected and the found shape.
+Completeness rule (one engine for every importer, :func:`ftp1_jax.conversion.tree_map.convert_tree`):
+every target leaf is filled exactly once, every source key is used or reported as skipped, and a missing
+key, an unexpected key or a shape mismatch raises :class:`ConversionError` naming the file, the key, the
+expected and the found shape.
 
 The geometry (width, depth, MLP width, patch, channels, token grid) is read from the state-dict shapes;
 the number of heads is not visible in shapes and comes from the caller, a T3 hydra ``network`` yaml next
@@ -29,15 +30,17 @@ import numpy as np
 from flax import nnx
 
 from ftp1_jax.conversion.torch_pickle import load_state_dict
+from ftp1_jax.conversion.tree_map import ConversionError
+from ftp1_jax.conversion.tree_map import Skip
+from ftp1_jax.conversion.tree_map import Target
+from ftp1_jax.conversion.tree_map import convert_tree
+from ftp1_jax.conversion.tree_map import path_str
 from ftp1_jax.models.vit import T3SensorEncoder
 from ftp1_jax.models.vit import T3Trunk
+from ftp1_jax.shared import params_io
 
 Kind = Literal["copy", "linear", "conv", "qkv", "qkv_bias", "attn_out"]
 STANDARD_HEADS = {192: 3, 384: 6, 768: 12, 1024: 16}
-
-
-class ConversionError(ValueError):
-    """A checkpoint does not match the target model (names the file, key and shapes)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +92,7 @@ def _transform(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray
 
 
 def flatten_pure(tree: Mapping, prefix: tuple = ()) -> dict[tuple, Any]:
-    """Nested dict -> {path tuple: leaf}."""
+    """Nested dict -> {path tuple: leaf}, keeping key types (nnx list indices stay ints)."""
     out: dict[tuple, Any] = {}
     for k, v in tree.items():
         if isinstance(v, Mapping):
@@ -99,19 +102,7 @@ def flatten_pure(tree: Mapping, prefix: tuple = ()) -> dict[tuple, Any]:
     return out
 
 
-def unflatten_pure(flat: Mapping[tuple, Any]) -> dict:
-    """{path tuple: leaf} -> nested dict."""
-    out: dict = {}
-    for path, leaf in flat.items():
-        node = out
-        for k in path[:-1]:
-            node = node.setdefault(k, {})
-        node[path[-1]] = leaf
-    return out
-
-
-def path_str(path: Sequence) -> str:
-    return "/".join(str(p) for p in path)
+unflatten_pure = params_io.unflatten  # {path tuple: leaf} -> nested dict
 
 
 def abstract_params(make: Any) -> dict:
@@ -157,27 +148,47 @@ def convert_by_rules(
 ) -> ConversionResult:
     """Apply ``rules`` to ``source`` to fill every leaf of ``target`` (a pure dict of shapes) once.
 
-    ``skip`` lists regexes of source keys that are allowed to remain unused (reported as skipped).
+    ``skip`` lists regexes of source keys that are allowed to remain unused (reported as skipped). The
+    completeness rule is :func:`ftp1_jax.conversion.tree_map.convert_tree`'s; this adds the declarative
+    rows, the missing-key check (a rule's source key must exist) and the source-shape check per kind.
     """
+    rules = list(rules)
     flat_target = flatten_pure(target)
     by_str = {path_str(p): p for p in flat_target}
-    filled: dict[tuple, np.ndarray] = {}
-    used: list[str] = []
+    table: dict[str, Target] = {}
     for rule in rules:
         dst_s = path_str(rule.dst)
         if dst_s not in by_str:
             raise ConversionError(
                 f"{where}: rule for {rule.src!r} targets {dst_s}, which the model does not have"
             )
-        dst = by_str[dst_s]
-        if dst in filled:
-            raise ConversionError(f"{where}: target {dst_s} would be filled twice (again from {rule.src!r})")
-        tshape = tuple(int(s) for s in flat_target[dst].shape)
+        tshape = tuple(int(s) for s in flat_target[by_str[dst_s]].shape)
         if rule.src not in source:
             raise ConversionError(
                 f"{where}: missing key {rule.src!r} (needed for {dst_s}, shape {_source_shape(rule.kind, tshape)})"
             )
-        x = np.asarray(source[rule.src])
+        if rule.src in table:
+            raise ConversionError(
+                f"{where}: two rules read {rule.src!r} ({path_str(table[rule.src].path)} and {dst_s})"
+            )
+        table[rule.src] = Target(by_str[dst_s], _checked_transform(rule, tshape, dst_s, where))
+    skip_res = [re.compile(s) for s in skip]
+
+    def decide(key: str) -> Target | Skip | None:
+        if key in table:
+            return table[key]
+        if any(r.fullmatch(key) for r in skip_res):
+            return Skip("matches the skip list")
+        return None
+
+    flat, report = convert_tree(dict(source), flat_target, decide, where=where)
+    return ConversionResult(unflatten_pure(flat), [r.src for r in rules], sorted(report.skipped))
+
+
+def _checked_transform(rule: Rule, tshape: tuple[int, ...], dst_s: str, where: str):
+    """The value transform of one rule, checking the source tensor's dtype and (torch) shape first."""
+
+    def transform(x: np.ndarray) -> np.ndarray:
         expected = _source_shape(rule.kind, tshape)
         if tuple(x.shape) != expected:
             raise ConversionError(
@@ -185,19 +196,9 @@ def convert_by_rules(
             )
         if not np.issubdtype(x.dtype, np.floating) and x.dtype.name != "bfloat16":
             raise ConversionError(f"{where}: key {rule.src!r}: expected a float tensor, found {x.dtype}")
-        filled[dst] = _transform(rule.kind, x.astype(np.float32), tshape)
-        used.append(rule.src)
-    unfilled = [path_str(p) for p in flat_target if p not in filled]
-    if unfilled:
-        raise ConversionError(f"{where}: model params not filled by any source key: {unfilled}")
-    leftover = [k for k in source if k not in set(used)]
-    skip_res = [re.compile(s) for s in skip]
-    unexpected = [k for k in leftover if not any(r.fullmatch(k) for r in skip_res)]
-    if unexpected:
-        raise ConversionError(
-            f"{where}: unexpected keys (not mapped to any model param, not in the skip list): {unexpected}"
-        )
-    return ConversionResult(unflatten_pure(filled), used, leftover)
+        return _transform(rule.kind, x.astype(np.float32), tshape)
+
+    return transform
 
 
 # ---- rules for timm ViT blocks ------------------------------------------------------------------------

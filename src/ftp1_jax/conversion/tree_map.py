@@ -1,7 +1,9 @@
 """Checked conversion of a foreign flat parameter dict into our parameter tree.
 
 Every conversion is a pure function ``source -> (our pure dict, report)`` built from a *rule*: a function that maps
-one source key to ``(target path, value transform)`` or to ``Skip(reason)``. ``convert_tree`` then enforces the
+one source key to ``(target path, value transform)`` or to ``Skip(reason)`` (``regex_rule`` builds one from a
+regex table, as the openpi and FTP-1 importers do; ``conversion.t3.convert_by_rules`` from a list of
+declarative (source key, target path, transform kind) rows, as the T3 and tactile importers do). ``convert_tree`` then enforces the
 completeness rule: every target leaf is filled exactly once (or explicitly left to fresh initialisation), every
 source key is used or reported as skipped, and every shape matches, each failure naming the key, the expected and
 the found shape.
@@ -59,8 +61,9 @@ class ConversionReport:
         return "\n".join(lines)
 
 
-def path_str(path: PathTuple) -> str:
-    return "/".join(path)
+def path_str(path: tuple) -> str:
+    """``("a", "blocks", 0, "kernel")`` -> ``"a/blocks/0/kernel"``."""
+    return "/".join(str(p) for p in path)
 
 
 def convert_tree(
@@ -109,8 +112,8 @@ def convert_tree(
         report.loaded[path_str(path)] = key
     if unmapped:
         raise ConversionError(
-            f"{len(unmapped)} {where} key(s) are neither converted nor explicitly skipped: {unmapped[:10]}"
-            + (" ..." if len(unmapped) > 10 else "")
+            f"{where}: unexpected keys ({len(unmapped)}), neither converted nor explicitly skipped: "
+            f"{unmapped[:10]}" + (" ..." if len(unmapped) > 10 else "")
         )
     missing = [p for p in target if p not in out]
     patterns = [re.compile(p) for p in allow_init]
