@@ -96,9 +96,14 @@ def test_trainer_batches_carry_the_discrete_state_like_the_policy(sp_model):
         tokenize_batch({"prompt": batch["prompt"]}, tok, discrete_state=True)
 
 
-def test_truncation_and_missing_model(sp_model, tmp_path):
+def test_truncation_and_missing_model(sp_model, tmp_path, caplog):
     tok = PaligemmaTokenizer(sp_model, max_len=4)
-    ids, mask = tok.tokenize("pick up the red cube insert the peg")
+    full = PaligemmaTokenizer(sp_model, max_len=64).tokenize("pick up the red cube insert the peg")[0]
+    with caplog.at_level("WARNING"):
+        for _ in range(3):
+            ids, mask = tok.tokenize("pick up the red cube insert the peg")
     assert mask.all() and ids.shape == (4,)
+    np.testing.assert_array_equal(ids, full[:4])  # the first max_len tokens are kept
+    assert tok.truncated == 3 and sum("truncated" in r.message for r in caplog.records) == 1
     with pytest.raises(FileNotFoundError, match=r"paligemma_tokenizer\.model"):
         PaligemmaTokenizer(tmp_path / "nope.model")

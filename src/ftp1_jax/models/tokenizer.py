@@ -32,6 +32,7 @@ class PaligemmaTokenizer:
             )
         self._sp = sentencepiece.SentencePieceProcessor(model_proto=path.read_bytes())
         self.max_len = max_len
+        self.truncated = 0  # prompts cut to max_len so far (the warning is logged for the first only)
 
     @property
     def vocab_size(self) -> int:
@@ -48,7 +49,13 @@ class PaligemmaTokenizer:
         else:
             tokens = self._sp.encode(clean, add_bos=True) + self._sp.encode("\n")
         if len(tokens) > self.max_len:
-            logger.warning("prompt of %d tokens truncated to max_len=%d", len(tokens), self.max_len)
+            if not self.truncated:
+                logger.warning(
+                    "prompt of %d tokens truncated to max_len=%d (warned once; count in .truncated)",
+                    len(tokens),
+                    self.max_len,
+                )
+            self.truncated += 1
             tokens = tokens[: self.max_len]
         n = len(tokens)
         ids = np.zeros(self.max_len, np.int32)
