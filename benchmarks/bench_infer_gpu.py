@@ -93,10 +93,16 @@ def flop_count(policy, obs: dict) -> dict:
     t = jax.ShapeDtypeStruct((1,), jnp.float32)
     vel_c = jax.jit(vel).lower(state, observation, cache, cached, x, t).compile()
     f_fill, f_step = flops(fill_c), flops(vel_c)
+    from ftp1_jax.tools.flops import model_flops
+
+    # XLA's cost analysis counts a scanned layer stack's loop body once, so these undercount by about the
+    # depth; the analytic count (tools/flops.py) is the one to divide by.
+    analytic = model_flops(policy.cfg, batch=1, image_pads=2).sampling(policy.num_steps)
     return {
-        "prefix_tactile_gflop": f_fill / 1e9,
-        "action_step_gflop": f_step / 1e9,
-        "total_gflop": (f_fill + policy.num_steps * f_step) / 1e9,
+        "xla_prefix_tactile_gflop": f_fill / 1e9,
+        "xla_action_step_gflop": f_step / 1e9,
+        "xla_total_gflop": (f_fill + policy.num_steps * f_step) / 1e9,
+        "analytic_total_gflop": analytic / 1e9,
     }
 
 
@@ -157,7 +163,12 @@ def main(argv: list[str] | None = None) -> int:
         f"p90 {r['p90_ms']:.1f}, p99 {r['p99_ms']:.1f} over {a.calls} calls (model {res['model_median_ms']:.1f} ms, "
         f"host {res['transform_median_ms']:.1f} ms); peak memory {res['peak_gib']} GiB (after init "
         f"{res['peak_after_init_gib']} GiB); finite actions: {res['finite']}"
-        + ("" if a.no_flops else f"; {res['total_gflop']:.0f} GFLOP per call")
+        + (
+            ""
+            if a.no_flops
+            else f"; {res['analytic_total_gflop']:.0f} GFLOP per call (analytic; XLA counts "
+            f"{res['xla_total_gflop']:.0f}, scanned layers once)"
+        )
     )
     print(json.dumps(res))
     return 0
