@@ -181,3 +181,20 @@ def test_sensor_adds_its_tokenizer_parameters():
     block = 4 * e + (3 * e * e + 3 * e) + (e * e + e) + (e * m + m) + (m * e + e)
     trunk = base.t3["trunk_depth"] * block + 2 * e + (e * d_t + d_t)
     assert count_params(keep_trunk)[0] - count_params(no_image)[0] == trunk
+
+
+def test_bfloat16_config_computes_the_tactile_path_in_bfloat16(ftp1):
+    """cfg.dtype reaches the tactile bank (T3 encoders, trunk, unified_proj): bf16 tokens close to float32's."""
+    from flax import nnx
+
+    model32, cfg = ftp1
+    cfg16 = cfg.replace(dtype="bfloat16")
+    model16 = nnx.merge(nnx.graphdef(random_model(cfg16)), nnx.state(model32))  # same float32 parameters
+    obs = make_obs(cfg)
+    tok16, valid16 = model16.embed_tactile(obs).tokens, model16.embed_tactile(obs).valid
+    tok32 = model32.embed_tactile(obs).tokens
+    assert model16.tactile.dtype == jnp.bfloat16 and tok16.dtype == jnp.bfloat16
+    assert tok32.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(valid16), np.asarray(model32.embed_tactile(obs).valid))
+    err = np.abs(np.asarray(tok16, np.float32) - np.asarray(tok32))
+    assert err.max() <= 0.05 * max(1.0, float(np.abs(np.asarray(tok32)).max()))

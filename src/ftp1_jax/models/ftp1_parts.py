@@ -34,7 +34,8 @@ def bank_config(cfg) -> tactile_lib.TactileBankConfig:
 def init_tactile_parts(model: nnx.Module, rngs: nnx.Rngs) -> None:
     """Attach ``tactile`` (encoder bank), ``state_encoder`` and, for tactile_vla, ``tactile_to_vlm`` to ``model``."""
     cfg = model.cfg
-    model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.float32, rngs=rngs)
+    # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
+    model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
     model.state_encoder = tactile_lib.StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
