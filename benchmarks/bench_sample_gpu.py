@@ -6,7 +6,9 @@
 Configuration (issue 8): released FTP-1 size, random weights, batch 1, two 224×224 cameras, a prompt at
 max_token_len, a 120-D state, a GelSight-Mini-like sensor with 2 pads of 224×224×3 in areas 0 and 1 and a 6-axis F/T
 in area 15; 10 Euler steps with the prefix+tactile KV cache. Prints compile time, median / p90 / p99 latency over
-``--iters`` synchronised calls, peak device memory, XLA's FLOP count and the fraction of the GPU's dense bf16 peak.
+``--iters`` synchronised calls, peak device memory, the analytic FLOP count (``tools/flops.py``) and the fraction
+of the GPU's dense bf16 peak it implies, and XLA's own count (``xla_flops``: its cost analysis counts a scanned
+layer stack once, so that figure undercounts by about the depth; divide by the analytic one).
 ``--tiny`` swaps in the ``ftp1_debug`` geometry so the script runs on a CPU.
 """
 

@@ -8,7 +8,8 @@ AdamW with untouched-parameter skipping, bf16 compute copy of float32 master wei
 Configuration (issue 8): released FTP-1 size (gemma_small tactile expert), random weights, per-GPU batch 16 of
 2 cameras 224×224, a prompt at max_token_len, a 120-D state, a GelSight-Mini-like sensor with 2 pads of 224×224×3 in
 areas 0 and 1 and a 6-axis F/T in area 15, horizon 32. Prints compile time, median / p90 step time, samples/s, peak
-device memory, and the model FLOPs per step (XLA's count) with the achieved fraction of the dense bf16 peak.
+device memory, and the model FLOPs per step with the achieved fraction of the dense bf16 peak (analytic, from
+``tools/flops.py``; XLA's ``xla_flops_per_step`` counts scanned layers once and undercounts).
 ``--tiny`` uses the toy geometry so the script runs on a CPU.
 """
 
