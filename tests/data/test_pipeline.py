@@ -228,6 +228,8 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
         )
     )
     key = "GelSightMini_image_224_224_3"
+    to_obs = jax.jit(lambda b: observation_from_batch(b, cfg)[0].tactile)
+    numeric = lambda b: {k: v for k, v in b.items() if np.asarray(v).dtype.kind in "biuf"}  # noqa: E731
     checked_gripper = False
     for _ in range(4):
         host, dev = next(host_it), next(dev_it)
@@ -237,8 +239,6 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
             "tokenized_prompt": np.zeros((4, 8), np.int32),
             "tokenized_prompt_mask": np.ones((4, 8), bool),
         }
-        to_obs = jax.jit(lambda b: observation_from_batch(b, cfg)[0].tactile)
-        numeric = lambda b: {k: v for k, v in b.items() if np.asarray(v).dtype.kind in "biuf"}  # noqa: E731
         got = to_obs({**numeric(dev), **extras})
         want = to_obs({**numeric(host), **extras})
         for k in want:

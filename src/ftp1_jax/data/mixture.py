@@ -101,41 +101,61 @@ def ftp1_mix_scales(
     return out
 
 
-def count_steps(folder: str | pathlib.Path) -> int:
-    """Total frames of every ``*.zarr`` in a domain folder (metadata only)."""
+def source_counts(folder: str | pathlib.Path) -> tuple[int, int]:
+    """(episodes, frames) over every ``*.zarr`` in a domain folder (metadata only)."""
     from ftp1_jax.data.source import list_zarr_files
 
-    return sum(ZarrEpisodeReader(f).num_frames for f in list_zarr_files(folder))
+    readers = [ZarrEpisodeReader(f) for f in list_zarr_files(folder)]
+    return sum(r.num_episodes for r in readers), sum(r.num_frames for r in readers)
+
+
+def count_steps(folder: str | pathlib.Path) -> int:
+    """Total frames of every ``*.zarr`` in a domain folder (metadata only)."""
+    return source_counts(folder)[1]
+
+
+def source_scales(
+    sources: Sequence[Mapping[str, Any]], steps: Mapping[str, int], groups: Mapping[str, Mapping]
+) -> dict[str, float]:
+    """{source: sample scale}: the number a source pins, else FTP-1's rule over the grouped sources in ``steps``
+    (a source with neither gets 0)."""
+    grouped = {
+        s["name"]: steps[s["name"]] for s in sources if s.get("group") in groups and s["name"] in steps
+    }
+    group_of = {s["name"]: s["group"] for s in sources if s["name"] in grouped}
+    computed = ftp1_mix_scales(grouped, group_of, groups) if grouped else {}
+    return {
+        s["name"]: float(s["sample_scale"])
+        if s.get("sample_scale") is not None
+        else computed.get(s["name"], 0.0)
+        for s in sources
+    }
 
 
 def mixture_domains(mix: Mapping[str, Any], root: str | pathlib.Path) -> list[DomainConfig]:
     """Enabled sources as domains (paths under ``root``), with scales filled in."""
     root = pathlib.Path(root)
     sources = [s for s in mix["sources"] if s.get("enabled", True)]
-    need = [s for s in sources if s.get("sample_scale") is None]
-    scales: dict[str, float] = {}
-    if need:
+    groups = mix.get("groups", {})
+    steps: dict[str, int] = {}
+    if any(s.get("sample_scale") is None for s in sources):  # step counts are only needed to compute scales
         steps = {
             s["name"]: count_steps(root / s.get("path", s["name"]))
             for s in sources
-            if s.get("group") in mix.get("groups", {})
+            if s.get("group") in groups
         }
-        group_of = {s["name"]: s["group"] for s in sources if s["name"] in steps}
-        scales = ftp1_mix_scales(steps, group_of, mix["groups"])
-    out = []
-    for s in sources:
-        scale = s.get("sample_scale")
-        out.append(
-            DomainConfig(
-                name=s["name"],
-                path=str(root / s.get("path", s["name"])),
-                use_trajectory_ratio=float(s.get("use_trajectory_ratio", 1.0)),
-                norm_stats_domain_name=s.get("norm_stats_domain_name", "") or s["name"],
-                sample_scale=float(scale) if scale is not None else scales.get(s["name"], 0.0),
-                embodiment=s.get("embodiment", ""),
-            )
+    scales = source_scales(sources, steps, groups)
+    return [
+        DomainConfig(
+            name=s["name"],
+            path=str(root / s.get("path", s["name"])),
+            use_trajectory_ratio=float(s.get("use_trajectory_ratio", 1.0)),
+            norm_stats_domain_name=s.get("norm_stats_domain_name", "") or s["name"],
+            sample_scale=scales[s["name"]],
+            embodiment=s.get("embodiment", ""),
         )
-    return out
+        for s in sources
+    ]
 
 
 def expand_copies(domains: Sequence[DomainConfig]) -> list[DomainConfig]:

@@ -28,16 +28,9 @@ from typing import Any
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.mixture import expand_copies
-from ftp1_jax.data.mixture import ftp1_mix_scales
 from ftp1_jax.data.mixture import load_mixture
-from ftp1_jax.data.source import list_zarr_files
-from ftp1_jax.data.zarr_io import ZarrEpisodeReader
-
-
-def source_counts(folder: pathlib.Path) -> tuple[int, int]:
-    """(episodes, steps) over every ``*.zarr`` of a domain folder, from metadata only."""
-    readers = [ZarrEpisodeReader(f) for f in list_zarr_files(folder)]
-    return sum(r.num_episodes for r in readers), sum(r.num_frames for r in readers)
+from ftp1_jax.data.mixture import source_counts
+from ftp1_jax.data.mixture import source_scales
 
 
 def mixture_table(
@@ -45,8 +38,8 @@ def mixture_table(
 ) -> list[dict[str, Any]]:
     """One row per enabled source present under ``root``: counts, scale, entries, final steps and share (%).
 
-    Scales follow ``ftp1_jax.data.mixture.mixture_domains`` exactly (pinned where the file sets a number,
-    else FTP-1's rule over the sources present); ``final_percentage`` = 100 x steps x scale / sum of those.
+    Scales come from ``ftp1_jax.data.mixture.source_scales``, as the loader's do (pinned where the file sets a
+    number, else FTP-1's rule over the sources present); ``final_percentage`` = 100 x steps x scale / sum of those.
     """
     root = pathlib.Path(root)
     sources = [s for s in mix["sources"] if s.get("enabled", True)]
@@ -63,13 +56,12 @@ def mixture_table(
         counts[s["name"]] = source_counts(folder)
     present = [s for s in sources if s["name"] in counts]
     groups = mix.get("groups", {})
-    grouped = {s["name"]: counts[s["name"]][1] for s in present if s.get("group") in groups}
-    computed = ftp1_mix_scales(grouped, {s["name"]: s["group"] for s in present}, groups) if grouped else {}
+    scales = source_scales(present, {name: c[1] for name, c in counts.items()}, groups)
     rows = []
     for s in present:
         episodes, steps = counts[s["name"]]
         pinned = s.get("sample_scale")
-        scale = float(pinned) if pinned is not None else computed.get(s["name"], 0.0)
+        scale = scales[s["name"]]
         entries = expand_copies([DomainConfig(s["name"], str(root), sample_scale=scale)])
         rows.append(
             {
