@@ -24,6 +24,7 @@ GRIP_FORCE_MAX = 22.0
 # N, pull_out_key (finger force limit 25 N; the finger travel caps a 12 mm key at 16-20 N)
 KEY_GRIP_MAX = 24.0
 CONTACT_N = 0.4  # N per pad for "touching"
+GRASP_PHASES = ("approach", "descend", "close", "squeeze")  # the phases _grasp drives
 
 
 def _spiral(step: float, radius: float) -> np.ndarray:
@@ -133,8 +134,19 @@ class Expert:
     def _top_pad_z(self, info, priv, below: float) -> float:
         return float(priv["obj_pos"][2] + info["obj_half"][2] - scene.PAD_HALF[2] - below)
 
+    def _grasp_phase(self, m, priv, info, below: float, then: str, min_z: float = -np.inf):
+        """During the grasp phases: (target, opening) toward a grasp with the pads ``below`` the object's top
+        (at least ``min_z``; fixed at the first call), switching to phase ``then`` once it holds. None after."""
+        if m["phase"] not in GRASP_PHASES:
+            return None
+        m.setdefault("pad_z", max(self._top_pad_z(info, priv, below), min_z))
+        tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
+        if done:
+            m["phase"] = then
+        return tgt, op
+
     def _act_insert(self, m, priv, info, xy_est):
-        if m["phase"] in ("approach", "descend", "close", "squeeze"):
+        if m["phase"] in GRASP_PHASES:
             pad_z = self._top_pad_z(info, priv, 0.001) if m["phase"] != "approach" else m.get("pad_z", 0.0)
             if m["phase"] == "approach":
                 m["pad_z"] = self._top_pad_z(info, priv, 0.001)
@@ -192,13 +204,9 @@ class Expert:
         return self._act_insert(m, priv, info, info["hole_estimate"])
 
     def _act_pull_out_key(self, m, priv, info):
-        if m["phase"] in ("approach", "descend", "close", "squeeze"):
-            # 5 mm below the top: room for the key to slip a little while the grip rises
-            m.setdefault("pad_z", self._top_pad_z(info, priv, 0.005))
-            tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
-            if done:
-                m["phase"] = "pull"
-            return tgt, op
+        # 5 mm below the top: room for the key to slip a little while the grip rises
+        if (grasping := self._grasp_phase(m, priv, info, 0.005, "pull")) is not None:
+            return grasping
         tgt = m["target"]
         v = 0.003
         if self.reactive:
@@ -223,12 +231,8 @@ class Expert:
         return tgt, self._grip_cmd(m)
 
     def _act_lift_can(self, m, priv, info):
-        if m["phase"] in ("approach", "descend", "close", "squeeze"):
-            m.setdefault("pad_z", max(self._top_pad_z(info, priv, 0.01), 0.02))
-            tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
-            if done:
-                m["phase"] = "lift"
-            return tgt, op
+        if (grasping := self._grasp_phase(m, priv, info, 0.01, "lift", min_z=0.02)) is not None:
+            return grasping
         tgt = m["target"]
         self._watch_slip(m, priv)
         bottom = priv["obj_pos"][2] - info["obj_half"][2]
@@ -238,12 +242,8 @@ class Expert:
         return tgt, self._grip_cmd(m)
 
     def _act_put_bottle(self, m, priv, info):
-        if m["phase"] in ("approach", "descend", "close", "squeeze"):
-            m.setdefault("pad_z", self._top_pad_z(info, priv, 0.005))
-            tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
-            if done:
-                m["phase"] = "lift"
-            return tgt, op
+        if (grasping := self._grasp_phase(m, priv, info, 0.005, "lift")) is not None:
+            return grasping
         tgt = m["target"]
         half = info["obj_half"]
         off = priv["obj_pos"] - priv["wrist_pos"]
@@ -280,12 +280,8 @@ class Expert:
         return tgt, op
 
     def _act_wipe_board(self, m, priv, info):
-        if m["phase"] in ("approach", "descend", "close", "squeeze"):
-            m.setdefault("pad_z", self._top_pad_z(info, priv, -0.002))
-            tgt, op, done = self._grasp(m, priv, info, m["pad_z"])
-            if done:
-                m["phase"] = "lift"
-            return tgt, op
+        if (grasping := self._grasp_phase(m, priv, info, -0.002, "lift")) is not None:
+            return grasping
         tgt = m["target"]
         half = info["obj_half"]
         off = priv["obj_pos"] - priv["wrist_pos"]
