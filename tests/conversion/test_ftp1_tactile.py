@@ -39,13 +39,19 @@ def _tol(ref: np.ndarray) -> float:
     return 1e-4 * max(1.0, float(np.abs(ref).max()))
 
 
-def test_tactile_tokens_match_fixture_every_batch(fixture, loaded):
-    bank = loaded[0]
+# tiny_overrides.json t3 heads per fixture; tiny_c's encoder (2 heads, MLP ratio 2) and trunk (4, 4) differ.
+FIXTURE_HEADS = {"tiny_a": HEADS, "tiny_c": dict(encoder_heads=2, trunk_heads=4)}
+
+
+@pytest.mark.parametrize("name", sorted(FIXTURE_HEADS))
+def test_tactile_tokens_match_fixture_every_batch(shared_reference, name):
+    fixture = shared_reference / "ftp1_fixtures" / name
+    bank = F.load_ftp1_tactile_bank(fixture / "checkpoint", **FIXTURE_HEADS[name])[0]
     with np.load(fixture / "inputs.npz") as inp, np.load(fixture / "outputs.npz") as out:
         inputs = {k: inp[k] for k in inp.files}
         ref = {k: out[k] for k in out.files}
     batches = sorted({k.split("/")[0] for k in inputs if "/tactile/" in k})
-    assert batches == ["b0"]
+    assert batches == (["b0"] if name == "tiny_a" else ["b0", "b1"])
     errors = {}
     for name in batches:
         ours = F.tactile_tokens_for_fixture_batch(bank, inputs, name)
@@ -61,7 +67,53 @@ def test_tactile_tokens_match_fixture_every_batch(fixture, loaded):
             assert err <= _tol(ref[key]), (key, err)
         tokens = ours[f"{name}/tactile/tokens"]
         assert np.all(tokens[~mask] == 0.0)
-    print("FTP-1 tiny_a tactile max abs errors:", errors)
+    print(f"FTP-1 {name} tactile max abs errors:", errors)
+
+
+def test_t3_encoder_and_trunk_geometry_may_differ(shared_reference):
+    """tiny_c: FTP-1's t3 sizes with encoder heads 2 / MLP ratio 2 and trunk heads 4 / MLP ratio 4 reach the model
+    config and the bank; only a width mismatch (FTP-1 feeds encoder tokens to the trunk unprojected) is refused."""
+    from ftp1_jax.conversion.ftp1 import model_config_from_ftp1
+    from ftp1_jax.conversion.ftp1 import t3_config_from_ftp1
+    from ftp1_jax.models import ftp1_parts
+    from ftp1_jax.models.config import ModelConfig
+    from ftp1_jax.models.tactile import ViTGeometry
+
+    fixture = shared_reference / "ftp1_fixtures" / "tiny_c"
+    sizes = json.loads((fixture / "tiny_overrides.json").read_text())
+    cfg = model_config_from_ftp1(fixture / "checkpoint", sizes=sizes)
+    assert cfg.t3 == dict(
+        width=24,
+        num_heads=2,
+        mlp_dim=48,
+        encoder_depth=1,
+        trunk_depth=2,
+        patch=16,
+        trunk_num_heads=4,
+        trunk_mlp_dim=96,
+    )
+    bank = ftp1_parts.bank_config(cfg)
+    assert bank.image_encoder == ViTGeometry(24, 1, 2, 48)
+    assert bank.trunk == ViTGeometry(24, 2, 4, 96)
+    # The same geometry as the one read from the checkpoint's tensor shapes.
+    from_shapes = F.bank_config_from_ftp1_checkpoint(fixture / "checkpoint", encoder_heads=2, trunk_heads=4)
+    assert (from_shapes.image_encoder, from_shapes.trunk) == (bank.image_encoder, bank.trunk)
+    # Without trunk keys the trunk takes the encoder's heads and MLP width (every preset in configs/models/).
+    plain = {k: v for k, v in cfg.t3.items() if not k.startswith("trunk_") or k == "trunk_depth"}
+    assert ftp1_parts.bank_config(cfg.replace(t3=plain)).trunk == ViTGeometry(24, 2, 2, 48)
+
+    with pytest.raises(ConversionError, match=r"encoder_embed_dim 24 != trunk_embed_dim 32"):
+        t3_config_from_ftp1(dict(sizes["t3"], trunk_embed_dim=32))
+    with pytest.raises(ConversionError, match=r"missing fields \['trunk_mlp_ratio'\]"):
+        t3_config_from_ftp1({k: v for k, v in sizes["t3"].items() if k != "trunk_mlp_ratio"})
+    with pytest.raises(
+        ValueError, match=r"ModelConfig.t3: missing keys \[\], unknown keys \['trunk_heads'\]"
+    ):
+        ModelConfig(t3=dict(cfg.t3, trunk_heads=4))
+    with pytest.raises(
+        ValueError, match=r"ModelConfig.t3: values must be positive integers, found \{'mlp_dim': 0\}"
+    ):
+        ModelConfig(t3=dict(cfg.t3, mlp_dim=0))
 
 
 def test_used_keys_cover_every_tactile_key(fixture, loaded):

@@ -279,6 +279,49 @@ def _gemma_geometry(name: str, sizes: dict) -> gemma.GemmaConfig | str:
     )
 
 
+T3_SIZE_FIELDS = (
+    "patch_size",
+    "encoder_embed_dim",
+    "encoder_heads",
+    "encoder_depth",
+    "encoder_mlp_ratio",
+    "trunk_embed_dim",
+    "trunk_heads",
+    "trunk_depth",
+    "trunk_mlp_ratio",
+)
+
+
+def t3_config_from_ftp1(t3: dict) -> dict:
+    """FTP-1's ``tactile_tokenizer_config.t3`` sizes (``T3_SIZE_FIELDS``) -> our ``ModelConfig.t3`` dict.
+
+    Encoder and trunk may differ in heads and MLP ratio (MLP width = ``int(embed_dim * mlp_ratio)``, as timm's
+    ``Block`` computes it); they must share the width, since FTP-1 feeds the encoder tokens to the trunk unprojected.
+    """
+    missing = [k for k in T3_SIZE_FIELDS if k not in t3]
+    if missing:
+        raise ConversionError(
+            f"T3 sizes: missing fields {missing}; expected {list(T3_SIZE_FIELDS)}, found {t3}"
+        )
+    if t3["encoder_embed_dim"] != t3["trunk_embed_dim"]:
+        raise ConversionError(
+            f"T3 sizes: encoder_embed_dim {t3['encoder_embed_dim']} != trunk_embed_dim {t3['trunk_embed_dim']}; "
+            "FTP-1 feeds the per-sensor encoder's tokens to the shared trunk without a projection, so the widths "
+            "must be equal"
+        )
+    width = int(t3["encoder_embed_dim"])
+    return dict(
+        width=width,
+        num_heads=int(t3["encoder_heads"]),
+        mlp_dim=int(width * t3["encoder_mlp_ratio"]),
+        encoder_depth=int(t3["encoder_depth"]),
+        trunk_depth=int(t3["trunk_depth"]),
+        patch=int(t3["patch_size"]),
+        trunk_num_heads=int(t3["trunk_heads"]),
+        trunk_mlp_dim=int(width * t3["trunk_mlp_ratio"]),
+    )
+
+
 def model_config_from_ftp1(
     ckpt_dir: str | pathlib.Path,
     *,
@@ -289,7 +332,8 @@ def model_config_from_ftp1(
     """Our ftp1 ModelConfig for a released checkpoint folder (model_config.json + tactile_input_config_file.json).
 
     ``sizes`` (e.g. a fixture's tiny_overrides.json) maps custom variant names to sizes and overrides the SigLIP and
-    T3 sizes FTP-1 hard-codes.
+    T3 sizes FTP-1 hard-codes (T3: ``sizes["t3"]``, else ``tactile_tokenizer_config.t3`` of model_config.json, else
+    T3 medium; fields in ``T3_SIZE_FIELDS``).
     """
     ckpt_dir = pathlib.Path(ckpt_dir)
     mc = json.loads((ckpt_dir / "model_config.json").read_text())
@@ -317,19 +361,8 @@ def model_config_from_ftp1(
             num_heads=hf["vision_num_attention_heads"],
             patch_size=hf["vision_patch_size"],
         )
-    t3 = sizes.get("t3")
-    t3_cfg = None
-    if t3:
-        if t3["encoder_embed_dim"] != t3["trunk_embed_dim"] or t3["encoder_heads"] != t3["trunk_heads"]:
-            raise ConversionError("T3 encoder and trunk must share width and heads (as T3 builds them)")
-        t3_cfg = dict(
-            width=t3["encoder_embed_dim"],
-            num_heads=t3["encoder_heads"],
-            encoder_depth=t3["encoder_depth"],
-            trunk_depth=t3["trunk_depth"],
-            mlp_dim=int(t3["encoder_embed_dim"] * t3["encoder_mlp_ratio"]),
-            patch=t3["patch_size"],
-        )
+    t3 = sizes.get("t3") or mc.get("tactile_tokenizer_config", {}).get("t3")
+    t3_cfg = t3_config_from_ftp1(t3) if t3 else None
     cfg = ModelConfig(
         variant="ftp1",
         vlm_variant=_gemma_geometry(mc["paligemma_variant"], sizes),

@@ -444,13 +444,14 @@ def fixture_batch_groups(
 
 
 def tactile_arrays(bank: TactileEncoderBank, groups: Mapping[str, Any]) -> dict[str, Any]:
-    """All intermediate tactile arrays for ``groups`` (one jitted program): ``tokens``, ``pad_mask``,
-    ``pre_unified`` and ``per_key/<name>/encoder_tokens`` (+ ``vit_tokens`` for image keys)."""
+    """All intermediate tactile arrays for ``groups`` (one jitted program): ``tokens`` (B, 48, D_t),
+    ``pad_mask`` (B, 48), ``pre_unified`` (B, 48, D_t) and ``per_key/<name>/encoder_tokens`` (B, N, D_t)
+    (+ ``vit_tokens`` (B, N, 1+P, E) for image keys)."""
     return _tactile_arrays(bank, dict(groups))
 
 
-@nnx.jit
-def _tactile_arrays(bank: TactileEncoderBank, groups: dict) -> dict[str, Any]:
+def tactile_intermediates(bank: TactileEncoderBank, groups: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`tactile_arrays` without its own jit, for use inside a caller's jitted program."""
     out: dict[str, Any] = {}
     for name, g in groups.items():
         out[f"per_key/{name}/encoder_tokens"] = bank.encode(g.key, g.values)
@@ -460,6 +461,9 @@ def _tactile_arrays(bank: TactileEncoderBank, groups: dict) -> dict[str, Any]:
     out["pre_unified"] = bank.assemble(scattered, valid)
     out["tokens"], out["pad_mask"] = bank(groups)
     return out
+
+
+_tactile_arrays = nnx.jit(tactile_intermediates)
 
 
 def tactile_tokens_for_fixture_batch(

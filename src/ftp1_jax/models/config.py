@@ -22,6 +22,10 @@ from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
 VARIANTS = ("pi0", "pi05", "ftp1", "tactile_vla")
+# ModelConfig.t3: required keys (the per-sensor encoder's geometry; width is shared with the trunk, which FTP-1 feeds
+# the encoder tokens without a projection), then the optional trunk keys (default: the encoder's value).
+T3_KEYS = ("width", "num_heads", "mlp_dim", "encoder_depth", "trunk_depth", "patch")
+T3_OPTIONAL_KEYS = ("trunk_num_heads", "trunk_mlp_dim")
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "models"
 
 
@@ -65,7 +69,9 @@ class ModelConfig:
     # fused kernel on GPU (bf16/fp16 only).
     attention_impl: str = "einsum"
     # Tactile (ftp1 / tactile_vla): the encoders, their token width (None -> tactile expert width, or the VLM width
-    # for tactile_vla) and the T3 image-encoder geometry.
+    # for tactile_vla) and the T3 image-encoder geometry (keys in T3_KEYS; the trunk takes the encoder's heads and
+    # MLP width unless the optional trunk_num_heads / trunk_mlp_dim say otherwise, as FTP-1's
+    # tactile_tokenizer_config.t3 allows).
     tactile_sensors: tuple[TactileSensorConfig, ...] = ()
     tactile_token_dim: int | None = None
     t3: dict = dataclasses.field(
@@ -94,6 +100,7 @@ class ModelConfig:
         )
         object.__setattr__(self, "tactile_sensors", sensors)
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
+        _check_t3(self.t3)
 
     # --- derived -------------------------------------------------------------------------------------------------
     @property
@@ -186,6 +193,20 @@ class ModelConfig:
         ]
         out["image_keys"] = list(self.image_keys)
         return out
+
+
+def _check_t3(t3: dict) -> None:
+    """``ModelConfig.t3`` must have every key of ``T3_KEYS``, only known keys, and positive integer values."""
+    missing = [k for k in T3_KEYS if k not in t3]
+    unknown = sorted(set(t3) - set(T3_KEYS) - set(T3_OPTIONAL_KEYS))
+    if missing or unknown:
+        raise ValueError(
+            f"ModelConfig.t3: missing keys {missing}, unknown keys {unknown}; expected {list(T3_KEYS)} "
+            f"and optionally {list(T3_OPTIONAL_KEYS)}, found {dict(t3)}"
+        )
+    bad = {k: v for k, v in t3.items() if isinstance(v, bool) or not isinstance(v, int) or v <= 0}
+    if bad:
+        raise ValueError(f"ModelConfig.t3: values must be positive integers, found {bad}")
 
 
 def model_config_names() -> list[str]:

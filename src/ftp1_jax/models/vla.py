@@ -125,12 +125,16 @@ class VLA(nnx.Module):
         tokens, valid = ftp1_parts.tactile_tokens(self, obs)
         return attention.Segment.create(tokens, valid, np.ones(tokens.shape[1], np.int32))
 
+    def time_embedding(self, timestep: jax.Array) -> jax.Array:
+        """adaRMS variants: swish(time_mlp_out(swish(time_mlp_in(sincos(t))))), timestep [B] -> [B, W_a]."""
+        emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
+        return nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(emb))))
+
     def time_condition(self, obs: Observation, timestep: jax.Array) -> jax.Array | None:
-        """adaRMS condition [B, C]: swish(out(swish(in(sincos(t))))), plus FTP-1's proprioception half."""
+        """adaRMS condition [B, C]: ``time_embedding(t)``, plus FTP-1's proprioception half."""
         if not self.cfg.uses_adarms:
             return None
-        emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
-        cond = nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(emb))))
+        cond = self.time_embedding(timestep)
         if self.cfg.proprio_in_adarms:
             from ftp1_jax.models import ftp1_parts
 

@@ -59,13 +59,9 @@ def model_flops(
     if cfg.variant == "ftp1":
         t3 = cfg.t3
         pad_tokens = (224 // t3["patch"]) ** 2 + 1
-        per_pad = _vit(
-            t3["width"],
-            t3["encoder_depth"] + t3["trunk_depth"],
-            t3["mlp_dim"],
-            pad_tokens,
-            t3["patch"] ** 2 * 3,
-        )
+        encoder = _vit(t3["width"], t3["encoder_depth"], t3["mlp_dim"], pad_tokens, t3["patch"] ** 2 * 3)
+        trunk = _vit(t3["width"], t3["trunk_depth"], t3.get("trunk_mlp_dim", t3["mlp_dim"]), pad_tokens, 0)
+        per_pad = encoder + trunk
         tactile = image_pads * per_pad + _gemma(cfg.tactile_expert, 48, 48)
     keys = t_prefix + (48 if cfg.variant == "ftp1" else 0) + cfg.action_horizon
     suffix = _gemma(cfg.action_expert, cfg.action_horizon, keys)

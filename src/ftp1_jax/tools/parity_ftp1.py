@@ -1,9 +1,17 @@
 """Parity against an FTP-1 fixture folder (checkpoint/, tiny_overrides.json, inputs.npz, fixture_meta.json).
 
-For every batch ``bK`` it writes ``bK/tactile/tokens``, ``bK/prefix/embs``, ``bK/loss/value``,
-``bK/velocity/v_cached``, ``bK/velocity/v_joint``, ``bK/sample/actions`` and ``bK/wrapper/actions_denorm``
-(the raw-observation path: normalise with the checkpoint's normalization/, sample, unnormalise). It never opens
-``outputs.npz``.
+For every batch ``bK`` it writes every array the fixture README names for ``outputs.npz``:
+
+- ``bK/tactile/{tokens,pad_mask,pre_unified}``, ``bK/tactile/per_key/<tactile key>/encoder_tokens`` (+ ``vit_tokens``
+  for image keys);
+- ``bK/prefix/{embs,pad_mask}``;
+- ``bK/loss/{x_t,u_t,v_t,per_element_sq_err,value}`` (the training forward at the given noise and time);
+- ``bK/velocity/{v_cached,v_joint,adarms_cond,state_encoder_out,time_mlp_out}`` at ``velocity_x_t``, ``velocity_t``;
+- ``bK/sample/{actions,times,x_steps,v_steps}`` (10 Euler steps from ``sample_noise``);
+- ``bK/wrapper/{actions_norm,actions_denorm}``: the raw-observation path (raw state and tactile normalised with the
+  checkpoint's normalization/, uint8 cameras, every camera visible as FTP-1's wrapper sets it, sample, unnormalise);
+
+and ``constants/fourier_scaling_factor_f32``. It never opens ``outputs.npz``.
 """
 
 from __future__ import annotations
@@ -15,49 +23,60 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftp1_jax.conversion import ftp1_tactile
 from ftp1_jax.conversion.ftp1 import convert_ftp1
 from ftp1_jax.conversion.ftp1 import model_config_from_ftp1
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
+from ftp1_jax.models.tactile import fourier_scaling_factors
 from ftp1_jax.models.vla import masked_mse
 
 
 def batch_observation(inputs, name: str, batch: dict, *, raw: bool = False, stats=None) -> Observation:
-    """The fixture batch ``name`` as an Observation (normalised inputs, or the raw ones normalised by ``stats``)."""
+    """The fixture batch ``name`` as an Observation: the normalised model inputs, or (``raw``) the wrapper's inputs,
+    i.e. uint8 cameras all visible and raw state / tactile normalised by ``stats`` (per tactile key, stats found by
+    its tokenizer key ``<sensor>_<type>_<shape>``, so two keys with one tokenizer, or one key name used by two
+    domains with different sensors, stay apart)."""
     cams = batch["cameras_in_token_order"]
     if raw:
         images = {c: jnp.asarray(inputs[f"{name}/images_uint8/{c}"]) for c in cams}
+        masks = {c: jnp.ones(inputs[f"{name}/image_masks/{c}"].shape, bool) for c in cams}
     else:
         images = {c: jnp.asarray(inputs[f"{name}/images/{c}"]) for c in cams}
-    masks = {c: jnp.asarray(inputs[f"{name}/image_masks/{c}"]) for c in cams}
+        masks = {c: jnp.asarray(inputs[f"{name}/image_masks/{c}"]) for c in cams}
+    keys = batch["tactile_keys_in_call_order"]
     state = np.asarray(inputs[f"{name}/state_raw" if raw else f"{name}/state"])
     tactile = {
-        k: np.asarray(inputs[f"{name}/tactile_raw/{k}" if raw else f"{name}/tactile/{k}"])
-        for k in batch["tactile"]
+        k: np.asarray(inputs[f"{name}/tactile_raw/{k}" if raw else f"{name}/tactile/{k}"]) for k in keys
     }
-    areas = {k: np.asarray(inputs[f"{name}/tactile_areas/{k}"]) for k in batch["tactile"]}
+    areas = {k: np.asarray(inputs[f"{name}/tactile_areas/{k}"]) for k in keys}
     if raw:
-        # Stats are keyed by tokenizer key; they are shared by every area of that key.
-        by_key = {batch["tokenizer_key_per_tactile_key"][k]: k for k in tactile}
         normed = norm_lib.normalize(
-            {"state": state, "tactile": {tk: tactile[k] for tk, k in by_key.items()}}, stats
+            {
+                "state": state,
+                "tactile": tactile,
+                "tactile_sensor": {k: batch["tactile"][k]["sensor"] for k in keys},
+                "tactile_type": {k: batch["tactile"][k]["type"] for k in keys},
+                "tactile_function_area": areas,
+            },
+            stats,
         )
         state = np.asarray(normed["state"], np.float32)
-        tactile = {k: np.asarray(normed["tactile"][tk], np.float32) for tk, k in by_key.items()}
+        tactile = {k: np.asarray(normed["tactile"][k], np.float32) for k in keys}
     b = state.shape[0]
-    groups = {
-        k: TactileGroup(
+    groups = {}
+    for k in keys:
+        values = tactile[k]
+        if values.ndim == len(batch["tactile"][k]["shape"]) + 1:  # (B, T=1, N, *D) -> (B, N, *D)
+            values = values[:, 0]
+        groups[k] = TactileGroup(
             batch["tokenizer_key_per_tactile_key"][k],
-            jnp.asarray(
-                tactile[k][:, 0] if tactile[k].ndim == len(batch["tactile"][k]["shape"]) + 1 else tactile[k]
-            ),
+            jnp.asarray(values),
             jnp.asarray(areas[k], jnp.int32),
             jnp.ones((b,), bool),
         )
-        for k in batch["tactile_keys_in_call_order"]
-    }
     return Observation(
         images=images,
         image_masks=masks,
@@ -68,29 +87,60 @@ def batch_observation(inputs, name: str, batch: dict, *, raw: bool = False, stat
     )
 
 
+NUM_STEPS = 10
+
+
 @jax.jit
 def _compute(model, obs: Observation, g: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    """Every reference array of one batch except the wrapper path."""
+    """Every reference array of one batch except the wrapper path (names as in ``outputs.npz``)."""
     b = g["actions"].shape[0]
+    out = {
+        f"tactile/{k}": v for k, v in ftp1_tactile.tactile_intermediates(model.tactile, obs.tactile).items()
+    }
+    prefix = model.embed_prefix(obs)
+    out["prefix/embs"], out["prefix/pad_mask"] = prefix.tokens, prefix.valid
+
+    time, noise, actions = g["loss_time"], g["loss_noise"], g["actions"]
+    x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
+    v_t = model.velocity_full(obs, x_t, time)
+    u_t = noise - actions
+    out |= {
+        "loss/x_t": x_t,
+        "loss/u_t": u_t,
+        "loss/v_t": v_t,
+        "loss/per_element_sq_err": jnp.square(v_t - u_t),
+    }
+    out["loss/value"] = masked_mse(model.flow_loss(obs, actions, noise, time), g["action_masks"])
+
     t = jnp.broadcast_to(g["velocity_t"], (b,))
     cache, cached = model.fill_cache(obs)
-    tactile, prefix = model.embed_tactile(obs), model.embed_prefix(obs)
-    sq_err = model.flow_loss(obs, g["actions"], g["loss_noise"], g["loss_time"])
-    return {
-        "tactile/tokens": tactile.tokens,
-        "tactile/pad_mask": tactile.valid,
-        "prefix/embs": prefix.tokens,
-        "prefix/pad_mask": prefix.valid,
-        "loss/value": masked_mse(sq_err, g["action_masks"]),
-        "velocity/v_cached": model.velocity_cached(obs, cache, cached, g["velocity_x_t"], t),
-        "velocity/v_joint": model.velocity_full(obs, g["velocity_x_t"], t),
-        "sample/actions": model.sample_actions(jax.random.key(0), obs, num_steps=10, noise=g["sample_noise"]),
-    }
+    out["velocity/v_cached"] = model.velocity_cached(obs, cache, cached, g["velocity_x_t"], t)
+    out["velocity/v_joint"] = model.velocity_full(obs, g["velocity_x_t"], t)
+    out["velocity/time_mlp_out"] = model.time_embedding(t)
+    out["velocity/adarms_cond"] = model.time_condition(obs, t)
+    out["velocity/state_encoder_out"] = model.state_encoder(obs.state.reshape(b, -1, obs.state.shape[-1]))
+
+    # The sampler step by step (FTP-1's loop: t from 1.0, t += dt in float32), and our while_loop sampler.
+    dt = jnp.float32(-1.0 / NUM_STEPS)
+
+    def euler(carry, _):
+        x, step_t = carry
+        v = model.velocity_cached(obs, cache, cached, x, jnp.broadcast_to(step_t, (b,)))
+        return (x + dt * v, step_t + dt), (step_t, v, x + dt * v)
+
+    x0 = g["sample_noise"].astype(jnp.float32)
+    _, (times, vs, xs) = jax.lax.scan(euler, (x0, jnp.float32(1.0)), None, length=NUM_STEPS)
+    out["sample/times"], out["sample/v_steps"] = times, vs
+    out["sample/x_steps"] = jnp.concatenate([x0[None], xs], axis=0)
+    out["sample/actions"] = model.sample_actions(
+        jax.random.key(0), obs, num_steps=NUM_STEPS, noise=g["sample_noise"]
+    )
+    return out
 
 
 @jax.jit
 def _sample(model, obs: Observation, noise: jax.Array) -> jax.Array:
-    return model.sample_actions(jax.random.key(0), obs, num_steps=10, noise=noise)
+    return model.sample_actions(jax.random.key(0), obs, num_steps=NUM_STEPS, noise=noise)
 
 
 def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
@@ -137,8 +187,14 @@ def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
             norm_type=train_cfg.get("norm_type", "zscore"),
         )
         raw_obs = batch_observation(inputs, name, batch, raw=True, stats=stats)
-        normed = _sample(model, raw_obs, g["sample_noise"])
-        denorm = norm_lib.unnormalize({"actions": np.asarray(normed, np.float64)}, stats)["actions"]
+        normed = np.asarray(_sample(model, raw_obs, g["sample_noise"]))
+        denorm = norm_lib.unnormalize({"actions": normed.astype(np.float64)}, stats)["actions"]
+        result[f"{name}/wrapper/actions_norm"] = normed
         result[f"{name}/wrapper/actions_denorm"] = np.asarray(denorm, np.float32)
+        if "constants/fourier_scaling_factor_f32" not in result:
+            bank = model.tactile.config
+            result["constants/fourier_scaling_factor_f32"] = fourier_scaling_factors(
+                bank.fourier_dim, bank.fourier_min_period, bank.fourier_max_period
+            )
     np.savez(out, **result)
     return result
