@@ -42,7 +42,12 @@ def test_nan_names_key_episode_step(tmp_path):
         build_raw_sample(r, 0, 5, SPEC, dataset="D")
 
 
-def test_unknown_sensor_and_wrong_shape(tmp_path):
+def test_unknown_sensor_and_wrong_shape(tmp_path, caplog):
+    """strict_sensors=True: an unregistered sensor, or one registered with another per-area shape, is an error;
+    by default both load as the data defines them, with one warning per (dataset, sensor)."""
+    from ftp1_jax.data.sample import reset_sensor_warnings
+
+    strict = SampleSpec(action_horizon=8, strict_sensors=True)
     r = _store(
         tmp_path, lambda ep: ep.__setitem__("right_tactile_sensor_ft", np.array(["Mystery"] * 12)), "u.zarr"
     )
@@ -50,10 +55,15 @@ def test_unknown_sensor_and_wrong_shape(tmp_path):
         DataError,
         match=r"unknown tactile sensor 'Mystery'.*configs/sensors/Mystery\.json.*key=right_tactile_data_ft",
     ):
-        build_raw_sample(r, 0, 3, SPEC)
-    assert build_raw_sample(r, 0, 3, SampleSpec(action_horizon=8, strict_sensors=False)).tactile_sensor == {
-        "right_tactile_ft": "Mystery"
-    }
+        build_raw_sample(r, 0, 3, strict)
+    reset_sensor_warnings()
+    with caplog.at_level("WARNING", logger="ftp1_jax.data"):
+        assert build_raw_sample(r, 0, 3, SPEC, dataset="D").tactile_sensor == {"right_tactile_ft": "Mystery"}
+        build_raw_sample(r, 0, 4, SPEC, dataset="D")
+    assert [rec.getMessage().split(";")[0].split(" (")[0] for rec in caplog.records] == [
+        "unknown tactile sensor 'Mystery'"
+    ]
+    assert "tokenizer key Mystery_state_6" in caplog.records[0].getMessage()
 
     def wrong(ep):
         ep["right_tactile_data_ft"] = np.zeros((12, 1, 5), dtype=np.float32)
@@ -63,7 +73,8 @@ def test_unknown_sensor_and_wrong_shape(tmp_path):
         DataError,
         match=r"registered as type 'state' with per-area shape \(6,\), found type 'state' with per-area shape \(5,\)",
     ):
-        build_raw_sample(r, 0, 0, SPEC)
+        build_raw_sample(r, 0, 0, strict)
+    assert build_raw_sample(r, 0, 0, SPEC).tactile["right_tactile_ft"].shape == (1, 1, 5)
 
 
 def test_missing_keys(tmp_path):

@@ -75,7 +75,7 @@ class DataConfig:
     action_joint_rep: str = "mix"
     image_size: tuple[int, int] = (224, 224)
     use_domain_condition: bool = False
-    strict_sensors: bool = True
+    strict_sensors: bool = False  # True: unregistered / mismatched tactile sensors are errors (SampleSpec)
     norm_type: str = "zscore"
     norm_mode: str = "all"
     norm_time_dim: bool = False

@@ -19,6 +19,8 @@ stays absolute; supplementary absolute). See ``docs/data.md`` and ``FTP1_DATA_CO
 from __future__ import annotations
 
 import dataclasses
+import logging
+import threading
 from typing import Any
 
 import numpy as np
@@ -45,6 +47,7 @@ JOINT_REPS = ("abs", "absolute", "relative", "mix")
 GLITCH_THRESHOLD = 100.0
 TACTILE_IMAGE_SIZE = 224
 DEFAULT_PROMPT = "finish tasks."
+log = logging.getLogger("ftp1_jax.data")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +57,8 @@ class SampleSpec:
     ``*_history`` are FTP-1's ``*_down_sample_steps``: frame offsets into the past, one per extra history
     frame (empty = history off, the released setting). ``image_size`` (h, w): cameras stored at another size
     are resized bilinearly (FTP-1 never resizes cameras and its training transform rejects non-224 frames).
+    ``strict_sensors``: a tactile sensor missing from the registry, or registered with another type or per-area
+    shape, is a ``DataError`` instead of a warning (off: the data defines the sensor, as in FTP-1).
     """
 
     action_horizon: int = 32
@@ -67,7 +72,7 @@ class SampleSpec:
     tactile_history: tuple[int, ...] = ()
     use_domain_condition: bool = False
     image_size: tuple[int, int] = (224, 224)
-    strict_sensors: bool = True
+    strict_sensors: bool = False
 
     def __post_init__(self) -> None:
         if self.action_horizon < 1 or self.action_down_sample_steps < 1:
@@ -371,22 +376,54 @@ def _resize_tactile_images(values: np.ndarray, view: _EpisodeView, key: str, t: 
     return out
 
 
+_SENSOR_WARNINGS: set[tuple[str, str]] = set()
+_SENSOR_WARNINGS_LOCK = threading.Lock()
+
+
 def _check_sensor(
     view: _EpisodeView, sensor: str, ttype: str, shape: tuple[int, ...], spec: SampleSpec, key: str, t: int
 ) -> None:
-    if not spec.strict_sensors:
+    """The data defines a tactile group's sensor, type and per-area shape (as in FTP-1); the registry documents
+    them. A sensor the registry lacks, or has with another type or per-area shape, loads as the data says, with
+    one warning per (dataset, sensor); ``spec.strict_sensors`` makes both cases a ``DataError``."""
+    reg = sensor_registry.get_sensor(sensor) if sensor_registry.has_sensor(sensor) else None
+    shape = tuple(int(s) for s in shape)
+    if reg is not None and reg.type == ttype and reg.per_area_shape == shape:
         return
-    if not sensor_registry.has_sensor(sensor):
-        raise DataError(
-            f"unknown tactile sensor {sensor!r} (registered: {sensor_registry.list_sensors()}); add "
-            f"configs/sensors/{sensor}.json or register_sensor(...): {view.loc(key, t)}"
+    if reg is None:
+        problem = f"unknown tactile sensor {sensor!r}"
+        error = (
+            f"{problem} (registered: {sensor_registry.list_sensors()}); add configs/sensors/{sensor}.json or "
+            "register_sensor(...)"
         )
-    reg = sensor_registry.get_sensor(sensor)
-    if reg.type != ttype or tuple(reg.per_area_shape) != tuple(shape):
-        raise DataError(
+    else:
+        problem = (
             f"sensor {sensor!r} is registered as type {reg.type!r} with per-area shape {reg.per_area_shape}, "
-            f"found type {ttype!r} with per-area shape {tuple(shape)}: {view.loc(key, t)}"
+            f"found type {ttype!r} with per-area shape {shape}"
         )
+        error = f"{problem}; fix configs/sensors/{sensor}.json or the dataset"
+    if spec.strict_sensors:
+        raise DataError(f"{error} (strict_sensors is on): {view.loc(key, t)}")
+    ident = (view.dataset or str(view.reader.path), sensor)
+    with _SENSOR_WARNINGS_LOCK:
+        if ident in _SENSOR_WARNINGS:
+            return
+        _SENSOR_WARNINGS.add(ident)
+    log.warning(
+        "%s; loading it as the data defines it: type %r, per-area shape %s, tokenizer key %s "
+        "(warned once per dataset and sensor; strict_sensors = true makes this an error): %s",
+        problem,
+        ttype,
+        shape,
+        sensor_registry.make_tokenizer_key(sensor, ttype, shape),
+        view.loc(key, t),
+    )
+
+
+def reset_sensor_warnings() -> None:
+    """Forget which (dataset, sensor) pairs were warned about, so the next sample warns again."""
+    with _SENSOR_WARNINGS_LOCK:
+        _SENSOR_WARNINGS.clear()
 
 
 def _expect_shape(view: _EpisodeView, key: str, frame_shape: tuple[int, ...]) -> None:

@@ -28,11 +28,21 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="openpi only: npz of the explicit noise/time inputs (see ftp1_jax.tools.parity_openpi.GIVEN_KEYS)",
     )
+    parser.add_argument(
+        "--strict-sensors",
+        action="store_true",
+        help="data only: a tactile sensor missing from configs/sensors/, or registered with another type or "
+        "per-area shape, is an error (default: the data defines it, with one warning per dataset and sensor)",
+    )
     args = parser.parse_args(argv)
     if not args.fixture.is_dir():
         parser.error(f"--fixture {args.fixture}: not a directory")
+    if args.strict_sensors and args.kind != "data":
+        parser.error("--strict-sensors applies to the data kind only")
     module = importlib.import_module(f"ftp1_jax.tools.parity_{args.kind}")
     kwargs = {"given": args.given} if args.given is not None else {}
+    if args.strict_sensors:
+        kwargs["strict_sensors"] = True
     arrays = module.run(args.fixture, args.out, **kwargs)
     print(f"wrote {len(arrays)} arrays to {args.out}")
     return 0

@@ -71,7 +71,7 @@ def _steps(value: object) -> tuple[int, ...]:
     return tuple(int(v) for v in text.replace(",", " ").split()) if text else ()
 
 
-def _spec_from(cli: dict) -> SampleSpec:
+def _spec_from(cli: dict, *, strict_sensors: bool = False) -> SampleSpec:
     kw: dict = {k: str(cli[k]) for k in _SPEC_FIELDS[:4] if k in cli}
     if "action_down_sample_steps" in cli:
         kw["action_down_sample_steps"] = int(str(cli["action_down_sample_steps"]))
@@ -81,15 +81,19 @@ def _spec_from(cli: dict) -> SampleSpec:
         kw["state_history"] = _steps(cli.get("state_down_sample_steps", ""))
         kw["image_history"] = _steps(cli.get("image_down_sample_steps", ""))
         kw["tactile_history"] = _steps(cli.get("tactile_down_sample_steps", ""))
-    return SampleSpec(action_horizon=int(str(cli.get("model.action_horizon", 32))), **kw)
+    return SampleSpec(
+        action_horizon=int(str(cli.get("model.action_horizon", 32))), strict_sensors=strict_sensors, **kw
+    )
 
 
-def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
-    """Write our arrays for the fixture's requested samples to ``out`` (npz) and return them."""
+def run(fixture: pathlib.Path, out: pathlib.Path, *, strict_sensors: bool = False) -> dict[str, np.ndarray]:
+    """Write our arrays for the fixture's requested samples to ``out`` (npz) and return them.
+
+    Tactile sensors come from the data (``strict_sensors`` makes an unregistered or mismatched one an error)."""
     fixture = pathlib.Path(fixture)
     cfg = json.loads((fixture / "fixture_config.json").read_text())
     cli = parse_ftp1_cli(list(cfg.get("ftp1_cli_args", [])))
-    spec = _spec_from(cli)
+    spec = _spec_from(cli, strict_sensors=strict_sensors)
     domains = {d.name: d for d in read_ftp1_dataset_config(fixture / "dataset_config.json")}
     stats_dir = _find_stats_dir(fixture, cli)
     norm_kw = {
