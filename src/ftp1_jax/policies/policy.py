@@ -436,6 +436,10 @@ class Policy:
         """Facts sent to clients: action_dim, action_horizon, tactile_sensors, image_keys, needs_images, domain..."""
         return dict(self._metadata)
 
+    # Row 0 of every chunk is the present state (FTP-1's actions are future states starting with the current
+    # frame); an executor that replays set-points drops it (``ftp1_jax.sim.rollout``).
+    chunk_starts_at_present = True
+
     @property
     def action_dim(self) -> int:
         """Width of the returned actions (the robot's action vector)."""
@@ -637,13 +641,9 @@ class Policy:
         """Number of input signatures compiled so far."""
         return len(self._compiled)
 
-    def infer(self, obs: dict, *, noise: np.ndarray | None = None) -> dict:
-        """One raw observation (no batch axis) -> ``{"actions": (H, A) float32, "policy_timing": {...}}``.
-
-        ``noise`` (H, 120) (or the observation key ``noise``) fixes the sampler's initial noise; otherwise it
-        is drawn from the policy's key (``seed``), split once per call.
-        """
-        t0 = time.perf_counter()
+    def _prepare(self, obs: Any, noise: np.ndarray | None) -> tuple[Observation, np.ndarray, np.ndarray]:
+        """Validate and transform one raw observation -> (Observation (B = 1), unified state (120,), noise
+        (1, H, 120) float32: the given one, the observation's ``noise`` key, or drawn from the policy's key)."""
         if not isinstance(obs, Mapping):
             raise ValueError(f"infer: expected an observation dict, found {type(obs).__name__}")
         obs = {k: v for k, v in obs.items() if k not in self.layout.ignored_keys}
@@ -660,16 +660,30 @@ class Policy:
             if noise.shape not in ((h, d), (1, h, d)):
                 raise ValueError(f"infer: noise must have shape ({h}, {d}), found {noise.shape}")
             noise = noise.reshape(1, h, d)
+        return observation, unified_state, noise
+
+    def _robot_actions(self, normed: np.ndarray, unified_state: np.ndarray) -> np.ndarray:
+        """Normalised unified chunk (H, 120) -> robot actions (H, A) float32."""
+        actions = T.unnormalize_actions(normed, self.norm_stats)
+        return robots_lib.unified_to_actions(actions, unified_state, self.layout).astype(np.float32)
+
+    def infer(self, obs: dict, *, noise: np.ndarray | None = None) -> dict:
+        """One raw observation (no batch axis) -> ``{"actions": (H, A) float32, "policy_timing": {...}}``.
+
+        ``noise`` (H, 120) (or the observation key ``noise``) fixes the sampler's initial noise; otherwise it
+        is drawn from the policy's key (``seed``), split once per call.
+        """
+        t0 = time.perf_counter()
+        observation, unified_state, noise = self._prepare(obs, noise)
         t1 = time.perf_counter()
         fn, compile_ms = self._compiled_for(observation, noise)
         t2 = time.perf_counter()
         normed = np.asarray(fn(self._state, observation, noise))[0]
         t3 = time.perf_counter()
-        actions = T.unnormalize_actions(normed, self.norm_stats)
-        robot_actions = robots_lib.unified_to_actions(actions, unified_state, self.layout)
+        robot_actions = self._robot_actions(normed, unified_state)
         t4 = time.perf_counter()
         return {
-            "actions": robot_actions.astype(np.float32),
+            "actions": robot_actions,
             "policy_timing": {
                 "infer_ms": (t4 - t0) * 1e3,
                 "transform_ms": (t1 - t0 + t4 - t3) * 1e3,
@@ -677,6 +691,44 @@ class Policy:
                 "compile_ms": compile_ms,
             },
         }
+
+    def infer_batch(self, observations: Sequence[dict], *, noise: np.ndarray | None = None) -> list[dict]:
+        """B raw observations -> B results of ``infer``, sampled in one call of the model at batch B.
+
+        Each observation goes through the same transforms as ``infer``; ``noise`` (B, H, 120) fixes the initial
+        noise per row (else each row draws its own, as ``infer`` would). The observations must share one input
+        signature (same cameras, tactile groups and prompt length), as a batch of one robot's environments does.
+        """
+        if not observations:
+            raise ValueError("infer_batch: expected at least one observation, found none")
+        if noise is not None and np.shape(noise)[0] != len(observations):
+            raise ValueError(
+                f"infer_batch: noise has {np.shape(noise)[0]} rows for {len(observations)} observations"
+            )
+        t0 = time.perf_counter()
+        parts = [self._prepare(o, None if noise is None else noise[i]) for i, o in enumerate(observations)]
+        sigs = {_signature(p[0]) for p in parts}
+        if len(sigs) != 1:
+            raise ValueError(
+                "infer_batch: the observations differ in structure (cameras, tactile groups or shapes); "
+                "batch only observations of one robot and sensor set"
+            )
+        observation = jax.tree.map(lambda *xs: np.concatenate(xs), *(p[0] for p in parts))
+        batch_noise = np.concatenate([p[2] for p in parts])
+        fn, compile_ms = self._compiled_for(observation, batch_noise)
+        t1 = time.perf_counter()
+        normed = np.asarray(fn(self._state, observation, batch_noise))
+        t2 = time.perf_counter()
+        out = [{"actions": self._robot_actions(normed[i], p[1])} for i, p in enumerate(parts)]
+        timing = {
+            "infer_ms": (time.perf_counter() - t0) * 1e3,
+            "model_ms": (t2 - t1) * 1e3,
+            "compile_ms": compile_ms,
+            "batch": len(parts),
+        }
+        for o in out:
+            o["policy_timing"] = timing
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------------

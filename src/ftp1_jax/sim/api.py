@@ -17,6 +17,7 @@ from ftp1_jax.sim import tasks as tasks_mod
 
 DEFAULT_SENSORS = ("SimGelSight", "SimWristFT")
 INSTRUCTION_WIDTH = 100
+TAIL_STEPS = 10  # control steps (0.4 s) recorded past a demonstration's success step
 
 
 def parse_sensors(sensor: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -91,11 +92,14 @@ def generate(
     only_successes: bool = True,
     calibration: dict | None = None,
     sim: env_mod.SimEnv | None = None,
+    tail_steps: int = TAIL_STEPS,
 ) -> dict:
     """Roll out the scripted expert and write ``episodes`` successful episodes to ``out_dir/<task>.zarr``.
 
     Seeds run from ``seed`` upwards in batches of exactly ``batch_size`` envs (one compiled shape); failed
-    expert episodes are skipped when ``only_successes``. Returns a
+    expert episodes are skipped when ``only_successes``. A successful episode is recorded for ``tail_steps``
+    control steps past its success step (``rollout.run_batch``), so the demonstrations show the task carried
+    through rather than stopping at the success threshold. Returns a
     summary dict (path, episodes written, frames, expert success rate, seconds).
     """
     from ftp1_jax.data.zarr_io import ZarrEpisodeWriter
@@ -123,7 +127,9 @@ def generate(
         need = episodes - written
         seeds = list(range(next_seed, next_seed + batch_size))
         next_seed += batch_size
-        res = rollout.run_batch(sim, rollout.ExpertPolicy(task), tk, seeds, record=True)
+        res = rollout.run_batch(
+            sim, rollout.ExpertPolicy(task), tk, seeds, record=True, tail_steps=tail_steps
+        )
         for r in res[: max(need, 0) if not only_successes else batch_size]:
             tried += 1
             ok += r.success
@@ -131,7 +137,7 @@ def generate(
                 continue
             writer.add_episode(episode_to_zarr(r.frames, r.instruction, sensors))
             written += 1
-            frames += r.length
+            frames += len(r.frames["state"])
     writer.close()
     return {
         "task": task,

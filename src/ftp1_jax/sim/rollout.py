@@ -7,15 +7,25 @@ of one environment holds
 - ``images/camera_main_rgb``, ``images/right_wrist_camera_rgb``: (S, S, 3) uint8 (only if the policy asks
   for images: attribute ``needs_images`` true, the default when absent);
 - ``state``: the 120-D unified state the data pipeline builds from the written episode (wrist pose relative to
-  itself = identity 6D, wrist x/y/z as 3 "arm joints" in dims 9..11, gripper opening in dim 44);
+  itself = identity 6D, wrist x/y/z as 3 "arm joints" in dims 9..11, gripper opening in dim 44). These are the
+  controller's **set-points** (the last commanded wrist position and gripper opening), not the measured values:
+  under load a position-controlled finger stops at the object while its command is millimetres tighter (that
+  gap is the grip force), so a policy trained on measured openings would command a grasp with no force;
 - ``tactile/<key>`` (N, *shape), ``tactile_area/<key>`` (N,) int32, ``tactile_sensor/<key>``,
   ``tactile_type/<key>`` for each configured sensor, keys ``right_tactile_<group>`` as the loader names them;
 - ``prompt``: the task instruction; ``env_index``, ``privileged`` (true state, for scripted experts only).
 
 Action execution (world frame; the gripper has a fixed orientation equal to the world's, so the FTP-1
-relative wrist pose reduces to a world-frame offset): row k of a chunk queried at wrist position p moves the
+relative wrist pose reduces to a world-frame offset): row k of a chunk queried at wrist set-point p moves the
 wrist to ``p + a_k[0:3]``; the gripper opening is ``a_k[44]`` (absolute, metres). Rotation dims 3..8 and all
-other dims are ignored. A policy's chunk is executed for ``replan_every`` rows before the next query.
+other dims are ignored. A policy's chunk is executed for ``replan_every`` rows before the next query. A policy
+whose chunks start at the present (``chunk_starts_at_present`` true, as every FTP-1 policy: row 0 of a chunk is
+the current state, the training data's "actions are future states") has row 0 dropped: its row k is executed
+at control step k - 1 after the query, so recorded set-points replay exactly.
+
+A policy with ``infer_batch(list[obs]) -> list[{"actions": ...}]`` is queried once per control step for all
+environments that need a new chunk (padded to the batch size, so one compiled shape serves the run);
+otherwise ``infer`` is called per environment.
 """
 
 from __future__ import annotations
@@ -94,7 +104,7 @@ class ExpertPolicy:
     def infer(self, obs: dict) -> dict:
         priv = obs["privileged"]
         tgt, op = self.expert.act(obs["env_index"], priv, obs["episode_info"])
-        return {"actions": action_row(priv["wrist_pos"], tgt, op)[None]}
+        return {"actions": action_row(np.asarray(obs["state"])[ARM_JOINT_DIMS], tgt, op)[None]}
 
 
 class RandomPolicy:
@@ -134,10 +144,43 @@ def _np_priv(priv: dict, i: int) -> dict:
     return {k: v[i] for k, v in priv.items()}
 
 
-def _ctrl(wrist_target: np.ndarray, opening: np.ndarray) -> np.ndarray:
-    w = np.clip(wrist_target, *WRIST_RANGE)
-    half = np.clip(opening, 0.0, scene.MAX_OPENING)[:, None] / 2
-    return np.concatenate([w, half, half], axis=1).astype(np.float32)
+def _setpoint(wrist_target: np.ndarray, opening: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Commanded (B,3) wrist targets and (B,) openings clipped to the actuator ranges: the set-points."""
+    return np.clip(wrist_target, *WRIST_RANGE), np.clip(opening, 0.0, scene.MAX_OPENING)
+
+
+def _ctrl(wrist: np.ndarray, opening: np.ndarray) -> np.ndarray:
+    """(B,5) float32 actuator controls for clipped set-points: wrist x/y/z, then each finger's half-opening."""
+    half = opening[:, None] / 2
+    return np.concatenate([wrist, half, half], axis=1).astype(np.float32)
+
+
+def _observation(
+    st: np.ndarray, ep, i: int, p: dict, cams, sens_np: dict, sensors, groups: dict[str, str]
+) -> dict:
+    """The policy observation of env ``i`` (module docstring)."""
+    obs = {"state": st, "prompt": ep.instruction, "env_index": i, "privileged": p, "episode_info": ep.info}
+    if cams is not None:
+        for cam in env_mod.CAMERA_NAMES:
+            obs[f"images/{cam}"] = cams[cam][i]
+    for n in sensors:
+        g = groups[n]
+        obs[f"tactile/{g}"] = sens_np[n][i]
+        obs[f"tactile_area/{g}"] = np.array(tactile.sensor_areas(n), np.int32)
+        obs[f"tactile_sensor/{g}"] = n
+        obs[f"tactile_type/{g}"] = tactile.SENSOR_TYPES[n]
+    return obs
+
+
+def _query(policy, observations: list[dict], batch: int) -> list[np.ndarray]:
+    """Chunks (H,120) for the observations: one ``infer_batch`` call (padded to ``batch`` with copies of the
+    first observation) when the policy has it, else one ``infer`` per observation."""
+    if hasattr(policy, "infer_batch"):
+        padded = observations + [observations[0]] * (batch - len(observations))
+        outs = policy.infer_batch(padded)[: len(observations)]
+    else:
+        outs = [policy.infer(o) for o in observations]
+    return [np.asarray(o["actions"], np.float64) for o in outs]
 
 
 def run_batch(
@@ -151,12 +194,17 @@ def run_batch(
     horizon: int | None = None,
     key_seed: int = 0,
     frame_hook=None,
+    tail_steps: int = 0,
 ) -> list[EpisodeResult]:
     """Roll out one episode per seed in parallel (one vmapped env each) and judge it.
 
     record: keep per-frame cameras, state, tactile and instruction (the zarr fields); horizon: control-step
     limit (default the task's); frame_hook(t, cams, sens) is called with the batch's camera images
-    {(B,S,S,3)} and sensors each step when given (used to save videos).
+    {(B,S,S,3)} and sensors each step when given (used to save videos); tail_steps: control steps a successful
+    episode keeps running (and recording) after its success step, within ``horizon``. Demonstrations need
+    that tail: an episode cut at its first success frame teaches a policy to stop exactly at the success
+    threshold (the last command, which crosses it, is never a recorded state). ``length`` stays the success
+    step.
     """
     b = len(seeds)
     cfg = sim.config
@@ -169,8 +217,10 @@ def run_batch(
         {k: np.stack([e.overrides[k] for e in eps]) for k in env_mod.OVERRIDE_FIELDS},
         np.stack([e.qpos for e in eps]),
     )
-    wrist = np.stack([e.qpos[list(sim.ids.wrist_qpos)] for e in eps]).astype(np.float64)
-    opening = np.full(b, scene.MAX_OPENING)
+    wrist, opening = _setpoint(
+        np.stack([e.qpos[list(sim.ids.wrist_qpos)] for e in eps]).astype(np.float64),
+        np.full(b, scene.MAX_OPENING),
+    )
     key = jax.random.PRNGKey(key_seed)
     key, k0 = jax.random.split(key)
     data, sens, priv = sim.step(ov, data, _ctrl(wrist, opening), np.zeros((b, 6), np.float32), k0)
@@ -180,12 +230,14 @@ def run_batch(
     data, sens, priv = sim.step(ov, data, _ctrl(wrist, opening), ft_bias, k0)
 
     needs_images = bool(getattr(policy, "needs_images", True)) or record or frame_hook is not None
+    skip = 1 if getattr(policy, "chunk_starts_at_present", False) else 0
     for i in range(b):
         if hasattr(policy, "reset"):
             policy.reset(i)
     queues: list[list[np.ndarray]] = [[] for _ in range(b)]
     bases = wrist.copy()
     status = ["running"] * b
+    tail = [tail_steps] * b
     reason = [""] * b
     length = [horizon] * b
     accs = [dict() for _ in range(b)]
@@ -198,61 +250,60 @@ def run_batch(
         cams = jax.tree_util.tree_map(np.asarray, sim.render_cameras(ov, data)) if needs_images else None
         if frame_hook is not None:
             frame_hook(t, cams, sens_np)
-        target = np.zeros((b, 3))
+        states = [unified_state(wrist[i], float(opening[i])) for i in range(b)]
+        active = [status[i] == "running" or (status[i] == "success" and tail[i] > 0) for i in range(b)]
+        asking = [i for i in range(b) if active[i] and not queues[i]]
+        if asking:
+            chunks = _query(
+                policy,
+                [
+                    _observation(
+                        states[i], eps[i], i, _np_priv(priv_np, i), cams, sens_np, cfg.sensors, groups
+                    )
+                    for i in asking
+                ],
+                b,
+            )
+            for i, acts in zip(asking, chunks):
+                if acts.ndim != 2 or acts.shape[1] != unified.ACTION_DIM or acts.shape[0] < 1 + skip:
+                    raise ValueError(
+                        f"run_batch: policy returned actions of shape {acts.shape}, expected "
+                        f"(H >= {1 + skip}, {unified.ACTION_DIM})"
+                    )
+                if not np.all(np.isfinite(acts)):
+                    raise ValueError(f"run_batch: policy returned non-finite actions (env {i}, step {t})")
+                acts = acts[skip:]
+                queues[i] = list(acts[: max(1, min(replan_every, len(acts)))])
+                bases[i] = wrist[i]
+        target, new_open = wrist.copy(), opening.copy()
         for i in range(b):
-            if status[i] != "running":
-                target[i] = priv_np["wrist_pos"][i]
+            if not active[i]:
                 continue
-            p = _np_priv(priv_np, i)
-            st = unified_state(p["wrist_pos"], float(p["opening"]))
             if record:
                 r = rec[i]
-                r.setdefault("state", []).append(st)
+                r.setdefault("state", []).append(states[i])
                 for cam in env_mod.CAMERA_NAMES:
                     r.setdefault(cam, []).append(cams[cam][i])
                 for n in cfg.sensors:
                     r.setdefault(n, []).append(sens_np[n][i])
-            if not queues[i]:
-                obs = {
-                    "state": st,
-                    "prompt": eps[i].instruction,
-                    "env_index": i,
-                    "privileged": p,
-                    "episode_info": eps[i].info,
-                }
-                if cams is not None:
-                    for cam in env_mod.CAMERA_NAMES:
-                        obs[f"images/{cam}"] = cams[cam][i]
-                for n in cfg.sensors:
-                    g = groups[n]
-                    obs[f"tactile/{g}"] = sens_np[n][i]
-                    obs[f"tactile_area/{g}"] = np.array(tactile.sensor_areas(n), np.int32)
-                    obs[f"tactile_sensor/{g}"] = n
-                    obs[f"tactile_type/{g}"] = tactile.SENSOR_TYPES[n]
-                acts = np.asarray(policy.infer(obs)["actions"], np.float64)
-                if acts.ndim != 2 or acts.shape[1] != unified.ACTION_DIM or acts.shape[0] < 1:
-                    raise ValueError(
-                        f"run_batch: policy returned actions of shape {acts.shape}, expected (H, {unified.ACTION_DIM})"
-                    )
-                if not np.all(np.isfinite(acts)):
-                    raise ValueError(f"run_batch: policy returned non-finite actions (env {i}, step {t})")
-                queues[i] = list(acts[: max(1, min(replan_every, len(acts)))])
-                bases[i] = p["wrist_pos"]
             a = queues[i].pop(0)
             target[i] = bases[i] + a[WRIST_DIMS]
-            opening[i] = a[GRIPPER_DIM]
+            new_open[i] = a[GRIPPER_DIM]
+        wrist, opening = _setpoint(target, new_open)
         key, k = jax.random.split(key)
-        data, sens, priv = sim.step(ov, data, _ctrl(target, opening), ft_bias, k)
+        data, sens, priv = sim.step(ov, data, _ctrl(wrist, opening), ft_bias, k)
         priv_np = jax.tree_util.tree_map(np.asarray, priv)
         for i in range(b):
+            if status[i] == "success" and active[i]:
+                tail[i] -= 1
             if status[i] != "running":
                 continue
-            s, why = task.check(eps[i].info, _np_priv(priv_np, i), accs[i])
+            st, why = task.check(eps[i].info, _np_priv(priv_np, i), accs[i])
             reason[i] = why
-            if s != "running":
-                status[i] = s
+            if st != "running":
+                status[i] = st
                 length[i] = t + 1
-        if all(s != "running" for s in status):
+        if not any(s == "running" or (s == "success" and n > 0) for s, n in zip(status, tail)):
             break
 
     out = []

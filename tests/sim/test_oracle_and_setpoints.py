@@ -1,0 +1,166 @@
+"""Observation -> action plumbing, independent of learning.
+
+- The recorded state is the controller's set-point and a successful demonstration carries a tail past its
+  success step, so replaying the recorded set-points (FTP-1's "actions are future states", row 0 dropped)
+  reproduces the expert's episode exactly.
+- The oracle (``sim.oracle.OraclePolicy``) serves the training pipeline's own chunks through a ``Policy``'s
+  input and output transforms; it must succeed wherever the expert did, and its state check must agree with
+  the pipeline to float32 rounding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ftp1_jax.data.config import DataConfig
+from ftp1_jax.data.config import DomainConfig
+from ftp1_jax.data.norm_stats import compute_norm_stats
+from ftp1_jax.data.pipeline import load_stats_for
+from ftp1_jax.data.sample import SampleSpec
+from ftp1_jax.data.source import DomainSource
+from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+from ftp1_jax.models.batch import make_tokenizer
+from ftp1_jax.models.config import TactileSensorConfig
+from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import create_model
+from ftp1_jax.policies.policy import Policy
+from ftp1_jax.sim import api
+from ftp1_jax.sim import oracle
+from ftp1_jax.sim import rollout
+from ftp1_jax.sim import tactile
+from ftp1_jax.sim import tasks
+
+B = 4
+TASK = "lift_can"
+H = 16
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return api.make_env(tactile.SENSOR_NAMES, tactile_size=16, camera_size=32)
+
+
+@pytest.fixture(scope="module")
+def demos(sim, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    summary = api.generate(TASK, tactile.SENSOR_NAMES, episodes=B, out_dir=out, seed=0, batch_size=B, sim=sim)
+    assert summary["expert_success_rate"] == 1.0  # so episode e is seed e
+    return out
+
+
+class Replay:
+    """Replays the zarr's recorded set-points as FTP-1 chunks (rows t..t+H-1 relative to row t)."""
+
+    chunk_starts_at_present = True
+    needs_images = False
+
+    def __init__(self, reader: ZarrEpisodeReader, replan_every: int):
+        self.eps = []
+        for e in range(reader.num_episodes):
+            n = reader.episode_length(e)
+            self.eps.append(
+                (
+                    reader.read("right_arm_joints", e, slice(0, n)).astype(np.float64),
+                    reader.read("right_hand_joints", e, slice(0, n))[:, 0].astype(np.float64),
+                )
+            )
+        self.replan_every, self.t = replan_every, {}
+
+    def reset(self, i: int) -> None:
+        self.t[i] = 0
+
+    def infer(self, obs: dict) -> dict:
+        i = obs["env_index"]
+        wrist, grip = self.eps[i]
+        t = min(self.t[i], len(wrist) - 1)
+        self.t[i] += self.replan_every
+        np.testing.assert_allclose(obs["state"][rollout.ARM_JOINT_DIMS], wrist[t], atol=1e-6)
+        rows = np.minimum(np.arange(t, t + H), len(wrist) - 1)
+        a = np.zeros((H, 120))
+        a[:, rollout.WRIST_DIMS] = wrist[rows] - wrist[t]
+        a[:, rollout.GRIPPER_DIM] = grip[rows]
+        return {"actions": a}
+
+
+def test_demonstrations_record_setpoints_and_a_tail(sim, demos):
+    """State = the commanded set-point: during the squeeze the commanded opening is tighter than the
+    measured one (the gap is the grip force), and the recording goes on past the success step."""
+    r = ZarrEpisodeReader(demos / f"{TASK}.zarr")
+    res = rollout.run_batch(sim, rollout.ExpertPolicy(TASK), tasks.get_task(TASK), list(range(B)))
+    for e in range(B):
+        n = r.episode_length(e)
+        assert n == res[e].length + api.TAIL_STEPS
+        grip = r.read("right_hand_joints", e, slice(0, n))[:, 0]
+        assert grip[0] == pytest.approx(0.09)  # the initial set-point: fully open
+        assert grip[-1] < 0.06 - 2 * 8.0 / 3000 + 1e-3  # squeezing below the can width (<= 6 cm) by >= 5 mm
+
+
+@pytest.mark.parametrize("replan_every", [1, 8])
+def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_every):
+    r = ZarrEpisodeReader(demos / f"{TASK}.zarr")
+    expert = rollout.run_batch(sim, rollout.ExpertPolicy(TASK), tasks.get_task(TASK), list(range(B)))
+    replay = rollout.run_batch(
+        sim, Replay(r, replan_every), tasks.get_task(TASK), list(range(B)), replan_every=replan_every
+    )
+    assert [x.success for x in replay] == [True] * B
+    assert [x.length for x in replay] == [x.length for x in expert]
+
+
+def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
+    sensors = tuple(
+        TactileSensorConfig(n, tactile.SENSOR_TYPES[n], tuple(s))
+        for n, s in (
+            ("SimGelSight", (224, 224, 3)),
+            ("SimOptical2", (224, 224, 3)),
+            ("SimTaxel4x4x3", (4, 4, 3)),
+            ("SimTaxel12x32", (12, 32)),
+            ("SimWristFT", (6,)),
+        )
+    )
+    cfg = get_model_config("ftp1_debug").replace(
+        tactile_sensors=sensors,
+        image_keys=("camera_main_rgb_0", "right_wrist_camera_rgb_0"),
+        image_size=32,
+        action_horizon=H,
+        max_token_len=48,
+    )
+    return Policy(
+        create_model(cfg, seed=0),
+        stats,
+        domain=data_cfg.domains[0].name,
+        robot="sim",
+        tokenizer=make_tokenizer(cfg),
+        image_size=(32, 32),
+    )
+
+
+def test_oracle_through_the_policy_transforms_succeeds(sim, demos, tmp_path):
+    domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
+    data_cfg = DataConfig(domains=(domain,), action_horizon=H, image_size=(32, 32))
+    data_cfg = dataclasses.replace(data_cfg, norm_stats_dir=str(tmp_path))
+    compute_norm_stats(data_cfg, tmp_path)
+    stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
+    policy = _toy_policy(data_cfg, stats)
+    spec = SampleSpec(action_horizon=H, image_size=(32, 32))
+    source = DomainSource(domain, spec, stats, load_images=False)
+    orc = oracle.OraclePolicy(policy, source, replan_every=8)
+    res = api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=B, seed=0, batch_size=B, sim=sim, image_size=32,
+                       tactile_size=16)  # fmt: skip
+    assert res["successes"] == B, res["failure_reasons"]
+
+
+def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path):
+    domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
+    data_cfg = DataConfig(
+        domains=(domain,), action_horizon=H, image_size=(32, 32), norm_stats_dir=str(tmp_path)
+    )
+    compute_norm_stats(data_cfg, tmp_path)
+    stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
+    source = DomainSource(domain, SampleSpec(action_horizon=H, image_size=(32, 32)), stats, load_images=False)
+    orc = oracle.OraclePolicy(_toy_policy(data_cfg, stats), source, replan_every=8)
+    with pytest.raises(ValueError, match="no recorded episode starts at this state"):
+        api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=1, seed=500, batch_size=B, sim=sim, image_size=32,
+                     tactile_size=16)  # fmt: skip
