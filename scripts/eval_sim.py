@@ -4,9 +4,13 @@
     python scripts/eval_sim.py --policy expert --task insert_hole --episodes 100
     python scripts/eval_sim.py --policy random --task lift_can --episodes 100
     python scripts/eval_sim.py --checkpoint DIR --task insert_hole --episodes 50 --video out/strip.png
+    python scripts/eval_sim.py --checkpoint DIR --task all --episodes 100     # every task, one call
 
-Prints the success rate with a 95 % Wilson interval, mean episode length and failure reasons; the LAST line
-printed is one JSON object with at least task, sensor, episodes, success_rate.
+Environments run batched (``--batch-size`` at a time, vmapped physics and cameras; a trained policy is asked
+once per control step for every environment that needs a chunk). Prints the success rate with a 95 % Wilson
+interval, mean episode length and failure reasons per task; the LAST line printed is one JSON object: for one
+task, with at least task, sensor, episodes, success_rate; for several (``--task all`` or ``a,b``),
+``{"results": [one such object per task], "mean_success_rate": ...}``.
 """
 
 from __future__ import annotations
@@ -20,13 +24,13 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--list", action="store_true", help="print task and sensor names and exit")
-    p.add_argument("--task")
+    p.add_argument("--task", help="a task name, several comma-separated, or 'all'")
     p.add_argument("--sensor", default="SimGelSight,SimWristFT", help="comma-separated sim sensor names")
     p.add_argument("--policy", default="expert", choices=["expert", "expert_notouch", "random"])
     p.add_argument("--checkpoint", default=None, help="trained policy directory (overrides --policy)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=1_000_000)
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=50)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--tactile-size", type=int, default=32)
     p.add_argument("--replan-every", type=int, default=8, help="chunk rows executed per policy query")
@@ -57,46 +61,66 @@ def main(argv: list[str] | None = None) -> int:
     from ftp1_jax.sim import api
     from ftp1_jax.sim import video
 
+    task_names = list(tasks.TASK_NAMES) if a.task == "all" else [t.strip() for t in a.task.split(",") if t]
     try:
-        tasks.get_task(a.task)
+        for t in task_names:
+            tasks.get_task(t)
         sensors = api.parse_sensors(a.sensor)
         calibration = json.loads(a.calibration) if a.calibration else None
         tactile.calibration_from_dict(calibration)
-        policy = api.make_policy(a.policy, a.task, sensors, checkpoint=a.checkpoint, seed=a.seed)
+        policies = {
+            t: api.make_policy(a.policy, t, sensors, checkpoint=a.checkpoint, seed=a.seed) for t in task_names
+        }
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    strip = video.FrameStrip(sensors, every=5) if a.video else None
     name = "checkpoint" if a.checkpoint else a.policy
-    out = api.evaluate(
-        policy,
-        a.task,
-        sensors,
-        a.episodes,
-        seed=a.seed,
-        image_size=a.image_size,
-        tactile_size=a.tactile_size,
-        batch_size=min(a.batch_size, a.episodes),
-        replan_every=a.replan_every,
-        calibration=calibration,
-        frame_hook=strip,
-        policy_name=name,
-    )
-    lo, hi = out["ci95"]
-    print(f"task {a.task}  policy {name}  sensors {out['sensor']}")
-    print(
-        f"success {out['successes']}/{out['episodes']} = {out['success_rate']:.3f}  (95% CI {lo:.3f}-{hi:.3f})"
-    )
-    print(
-        f"mean episode length {out['mean_length']:.1f} control steps; {out['env_steps_per_s']:.0f} env-steps/s"
-    )
-    for r, c in out["failure_reasons"].items():
-        print(f"  failure {r}: {c}")
-    if strip is not None:
-        out["video"] = strip.save(a.video)
-        print(f"frame strip saved to {out['video']}")
-    print(json.dumps(out))
+    env = api.make_env(sensors, a.tactile_size, a.image_size, calibration)
+    results = []
+    for task, policy in policies.items():
+        strip = video.FrameStrip(sensors, every=5) if a.video else None
+        out = api.evaluate(
+            policy,
+            task,
+            sensors,
+            a.episodes,
+            seed=a.seed,
+            image_size=a.image_size,
+            tactile_size=a.tactile_size,
+            batch_size=min(a.batch_size, a.episodes),
+            replan_every=a.replan_every,
+            sim=env,
+            frame_hook=strip,
+            policy_name=name,
+        )
+        lo, hi = out["ci95"]
+        print(f"task {task}  policy {name}  sensors {out['sensor']}")
+        print(
+            f"success {out['successes']}/{out['episodes']} = {out['success_rate']:.3f}  (95% CI {lo:.3f}-{hi:.3f})"
+        )
+        print(
+            f"mean episode length {out['mean_length']:.1f} control steps; {out['env_steps_per_s']:.0f} env-steps/s"
+        )
+        for r, c in out["failure_reasons"].items():
+            print(f"  failure {r}: {c}")
+        if strip is not None:
+            path = a.video if len(policies) == 1 else _per_task(a.video, task)
+            out["video"] = strip.save(path)
+            print(f"frame strip saved to {out['video']}")
+        results.append(out)
+    if len(results) == 1:
+        print(json.dumps(results[0]))
+    else:
+        mean = sum(r["success_rate"] for r in results) / len(results)
+        print(f"mean success over {len(results)} tasks: {mean:.3f}")
+        print(json.dumps({"results": results, "mean_success_rate": mean}))
     return 0
+
+
+def _per_task(path: str, task: str) -> str:
+    """``out/strip.png`` -> ``out/strip_<task>.png``."""
+    stem, dot, ext = path.rpartition(".")
+    return f"{stem}_{task}.{ext}" if dot else f"{path}_{task}"
 
 
 if __name__ == "__main__":

@@ -1,14 +1,16 @@
 #!/usr/bin/env python
 """The toy run on the simulated tactile benchmark, end to end, on a CPU.
 
-    python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can,insert_hole] [--episodes 12]
-        [--eval-episodes 4] [--steps 600]
+    python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can] [--episodes N]
+        [--eval-episodes 100] [--steps N] [--eval-every N] [--curve-episodes N]
 
 1. generate scripted-expert episodes in MuJoCo MJX for each task (FTP-1's zarr format), unless present;
 2. compute their per-domain normalisation statistics;
-3. train the toy FTP-1 (`configs/train/ftp1_toy_sim.toml`, the `ftp1_toy` model) on them;
-4. evaluate the trained policy closed loop in the simulator beside the scripted expert and a random policy;
-5. print the success table (the last line is one JSON object with every number).
+3. train the toy FTP-1 (`configs/train/ftp1_toy_sim.toml`) on them, evaluating it in the simulator every
+   ``--eval-every`` steps on a fixed seed set (the learning curve, written to metrics.jsonl and TensorBoard);
+4. evaluate the final policy closed loop on ``--eval-episodes`` seeded episodes beside the scripted expert
+   and a random policy, with 95 % intervals;
+5. print the success table and the curve (the last line is one JSON object with every number).
 """
 
 from __future__ import annotations
@@ -22,6 +24,10 @@ import sys
 import time
 
 SENSOR = "SimGelSight,SimWristFT"
+EPISODES = 64  # expert demonstrations per task
+CURVE_EPISODES = 20  # episodes per learning-curve point (fixed seeds)
+GEN_BATCH = 16  # environments per generation batch
+EVAL_BATCH = 50  # environments per evaluation batch
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -29,12 +35,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/quickstart"))
-    parser.add_argument("--tasks", default="lift_can,insert_hole", help="comma-separated sim task names")
-    parser.add_argument("--episodes", type=int, default=12, help="expert episodes generated per task")
+    parser.add_argument("--tasks", default="lift_can", help="comma-separated sim task names")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help="expert episodes generated per task")
     parser.add_argument(
-        "--eval-episodes", type=int, default=4, help="closed-loop episodes per task and policy"
+        "--eval-episodes", type=int, default=100, help="final closed-loop episodes per task and policy"
     )
-    parser.add_argument("--steps", type=int, default=600, help="training steps")
+    parser.add_argument("--steps", type=int, default=None, help="training steps (default: the config's)")
+    parser.add_argument(
+        "--eval-every", type=int, default=None, help="steps between learning-curve points (0: none)"
+    )
+    parser.add_argument(
+        "--curve-episodes", type=int, default=CURVE_EPISODES, help="episodes per learning-curve point"
+    )
     parser.add_argument("--image-size", type=int, default=64, help="simulated camera resolution")
     parser.add_argument("--tactile-size", type=int, default=32, help="simulated gel-pad image resolution")
     return parser.parse_args(argv)
@@ -74,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             out_dir=data_root / task,
             image_size=args.image_size,
             tactile_size=args.tactile_size,
+            batch_size=GEN_BATCH,
             sim=env,
         )
         print(
@@ -81,27 +94,41 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     # 2. norm stats
-    cfg = get_config(
-        "ftp1_toy_sim",
+    overrides = {"checkpoint_dir": str(args.out / "train"), "overwrite": "true"}
+    if args.steps is not None:
+        overrides["num_train_steps"] = str(args.steps)
+    if args.eval_every is not None:
+        overrides["eval.every"] = str(args.eval_every)
+    overrides.update(
         {
-            "checkpoint_dir": str(args.out / "train"),
-            "num_train_steps": str(args.steps),
-            "overwrite": "true",
-        },
+            "eval.episodes": str(args.curve_episodes),
+            "eval.image_size": str(args.image_size),
+            "eval.tactile_size": str(args.tactile_size),
+            "eval.sensor": SENSOR,
+        }
     )
+    cfg = get_config("ftp1_toy_sim", overrides)
     domains = tuple(DomainConfig(name=f"Sim_{t}", path=str((data_root / t).resolve())) for t in tasks)
     stats_dir = args.out / "norm_stats"
     data_cfg = dataclasses.replace(cfg.data, domains=domains, norm_stats_dir=str(stats_dir.resolve()))
     compute_norm_stats(data_cfg, stats_dir)
     print(f"[stats] {stats_dir}")
 
-    # 3. training
+    # 3. training, with the learning curve
     cfg = dataclasses.replace(cfg, data=data_cfg)
+    t_train = time.time()
     result = train.main(cfg)
     records = result["records"]
+    train_minutes = (time.time() - t_train) / 60
     print(
-        f"[train] loss {records[0]['loss']:.4f} -> {records[-1]['loss']:.4f} over {result['final_step']} steps"
+        f"[train] loss {records[0]['loss']:.4f} -> {records[-1]['loss']:.4f} over {result['final_step']} steps "
+        f"({train_minutes:.1f} min, curve included)"
     )
+    curve = [
+        {"step": e["step"], "task": task, **{k: r[k] for k in ("success_rate", "ci95", "episodes")}}
+        for e in result["evals"]
+        for task, r in e["eval"].items()
+    ]
     export = pathlib.Path(result["run_dir"]) / "export"
 
     # 4. evaluation
@@ -116,16 +143,28 @@ def main(argv: list[str] | None = None) -> int:
                 episodes=args.eval_episodes,
                 image_size=args.image_size,
                 tactile_size=args.tactile_size,
+                batch_size=min(EVAL_BATCH, args.eval_episodes),
                 sim=env,
                 policy_name=name,
             )
             rows.append(
-                {"task": task, "policy": name, **{k: out[k] for k in ("success_rate", "ci95", "episodes")}}
+                {
+                    "task": task,
+                    "policy": name,
+                    **{k: out[k] for k in ("success_rate", "ci95", "episodes", "failure_reasons")},
+                }
             )
-            print(f"[eval] {task:14s} {name:8s} {out['success_rate']:.2f}  ({out['episodes']} episodes)")
+            lo, hi = out["ci95"]
+            print(
+                f"[eval] {task:14s} {name:8s} {out['success_rate']:.2f} (95 % CI {lo:.2f}-{hi:.2f}, "
+                f"{out['episodes']} episodes) {out['failure_reasons']}"
+            )
 
-    # 5. table
+    # 5. tables
     print()
+    print("learning curve (success on the fixed curve seeds):")
+    for c in curve:
+        print(f"  step {c['step']:5d} {c['task']:14s} {c['success_rate']:.2f} ({c['episodes']} episodes)")
     print(f"{'task':14s} " + " ".join(f"{p:>8s}" for p in ("trained", "expert", "random")))
     for task in tasks:
         rates = {r["policy"]: r["success_rate"] for r in rows if r["task"] == task}
@@ -134,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps(
             {
                 "minutes": round((time.time() - t_start) / 60, 1),
+                "train_minutes": round(train_minutes, 1),
                 "final_loss": records[-1]["loss"],
                 "results": rows,
+                "curve": curve,
             }
         )
     )

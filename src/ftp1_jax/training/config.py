@@ -126,6 +126,29 @@ class InitConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation in the simulator during training (``ftp1_jax.sim.train_eval``).
+
+    Every ``every`` steps (0: never) and after the last step, the current weights (EMA when enabled) are
+    exported to ``<run_dir>/eval/<step>`` and rolled out on ``episodes`` seeded episodes (seeds ``seed`` ..
+    ``seed + episodes - 1``, the same at every evaluation) per task; success rates and 95 % intervals go to
+    metrics.jsonl and TensorBoard (``eval/<task>/success_rate``). ``tasks`` empty: every training domain
+    named ``Sim_<task>``; ``sensor`` empty: the model's sim sensors.
+    """
+
+    every: int = 0
+    episodes: int = 20
+    tasks: tuple[str, ...] = ()
+    sensor: str = ""
+    seed: int = 1_000_000
+    image_size: int = 64
+    tactile_size: int = 32
+    batch_size: int = 50
+    replan_every: int = 8
+    keep_exports: bool = False  # keep <run_dir>/eval/<step> after evaluating it
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     name: str
     model: Any
@@ -143,6 +166,7 @@ class TrainConfig:
     sharding: ShardingConfig = ShardingConfig()
     logging: LoggingConfig = LoggingConfig()
     init: InitConfig = InitConfig()
+    eval: EvalConfig = EvalConfig()
 
     def __post_init__(self) -> None:
         if self.resume and self.overwrite:

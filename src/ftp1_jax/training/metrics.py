@@ -127,6 +127,19 @@ class MetricsLogger:
         self._reset()
         return record
 
+    def log_eval(self, step: int, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        """Write one evaluation ({task: {"success_rate", "ci95", ...}}) at ``step`` to metrics.jsonl
+        (``{"step", "eval"}``), TensorBoard (``eval/<task>/success_rate``) and wandb; returns the record."""
+        record = {"step": step, "eval": results}
+        self.jsonl.write(json.dumps(record) + "\n")
+        self.jsonl.flush()
+        scalars = {f"eval/{task}/success_rate": float(r["success_rate"]) for task, r in results.items()}
+        if self.tb is not None:
+            self.tb.scalars(step, scalars)
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=step)
+        return record
+
     def close(self) -> None:
         self.jsonl.close()
         if self.tb is not None:

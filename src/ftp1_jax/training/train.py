@@ -149,6 +149,16 @@ def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
     return _state.join(state.ema, frozen)
 
 
+def _make_evaluator(config: _config.TrainConfig, names, run_dir: pathlib.Path):
+    """The in-training simulator evaluation (``eval.every > 0``), or None."""
+    if config.eval.every <= 0:
+        return None
+    from ftp1_jax.sim.train_eval import SimEvaluator
+
+    domains = list(names or ()) or [d.name for d in getattr(config.data, "domains", ())]
+    return SimEvaluator(config, domains, run_dir)
+
+
 def main(
     config: _config.TrainConfig,
     *,
@@ -156,7 +166,8 @@ def main(
     data_factory: DataFactory | None = None,
     loss_fn: _domain_step.LossFn = _domain_step.default_loss,
 ) -> dict[str, Any]:
-    """Train `config`. Returns {"run_dir", "final_step", "records" (the logged interval records)}.
+    """Train `config`. Returns {"run_dir", "final_step", "records" (the logged interval records), "evals"
+    (the in-training simulator evaluations, ``eval.every``)}.
 
     model_factory(rngs) -> NNX model (default `config.model.create`); data_factory(BatchLayout) ->
     BatchIterator (default `config.data.make_train_iterator`); loss_fn(model, rng, local_batch) -> scalar
@@ -199,10 +210,12 @@ def main(
     )
 
     logger = _metrics.MetricsLogger(run_dir, config.logging, start, total, config_dict)
+    evaluator = _make_evaluator(config, names, run_dir)
     batch_sharding = NamedSharding(mesh, _sharding.batch_spec())
     step_fn = None
     pending: tuple[int, dict[str, Any]] | None = None
     records: list[dict[str, Any]] = []
+    evals: list[dict[str, Any]] = []
 
     def settle(done: int, metrics: dict[str, Any]) -> None:
         host = jax.tree.map(np.asarray, metrics)
@@ -252,6 +265,8 @@ def main(
                         records.append(record)
             if save:
                 ckpt.save(state, data_state, assets)
+            if evaluator is not None and (done % config.eval.every == 0 or done == total):
+                evals.append(logger.log_eval(done, evaluator(done, _export_tree(spec, state), assets)))
         ckpt.wait()
         if config.checkpoint.export_params:
             path = _checkpoints.export_params(
@@ -261,4 +276,4 @@ def main(
     finally:
         logger.close()
         ckpt.close()
-    return {"run_dir": run_dir, "final_step": int(state.step), "records": records}
+    return {"run_dir": run_dir, "final_step": int(state.step), "records": records, "evals": evals}
