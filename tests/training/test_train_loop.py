@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 import struct
 import subprocess
 import sys
@@ -18,8 +19,8 @@ from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import metrics as _metrics
 from ftp1_jax.training import train as _train
-from ftp1_jax.training.config import REPO_ROOT
 
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[2]
 SECTIONS = {"model": ToyModelConfig, "data": ToyDataConfig}
 SMALL = {
     "model.action_dim": "7",

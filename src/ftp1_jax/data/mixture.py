@@ -30,6 +30,7 @@ from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.config import read_ftp1_dataset_config
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+from ftp1_jax.shared.configs import config_dir
 
 SOURCE_FIELDS = {
     "name",
@@ -48,20 +49,11 @@ SOURCE_FIELDS = {
 }
 
 
-def config_dir() -> pathlib.Path:
-    """``configs/data`` of the repository (found above this file)."""
-    for parent in pathlib.Path(__file__).resolve().parents:
-        cand = parent / "configs" / "data"
-        if cand.is_dir():
-            return cand
-    raise FileNotFoundError("configs/data not found above the ftp1_jax package")
-
-
 def load_mixture(name_or_path: str) -> dict[str, Any]:
     """Parse and check a mixture file (a name under ``configs/data/`` or a path)."""
     p = pathlib.Path(name_or_path)
     if not p.suffix:
-        p = config_dir() / f"{name_or_path}.json"
+        p = config_dir("data") / f"{name_or_path}.json"
     if not p.is_file():
         raise FileNotFoundError(f"mixture {name_or_path!r}: no file {p}")
     payload = json.loads(p.read_text())

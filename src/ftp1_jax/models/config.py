@@ -13,16 +13,15 @@ Variants are the same code with different parts switched on:
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 from typing import Any
 
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
+from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
 VARIANTS = ("pi0", "pi05", "ftp1", "tactile_vla")
-CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "models"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,9 +188,10 @@ class ModelConfig:
 
 
 def model_config_names() -> list[str]:
-    return preset_names(CONFIG_DIR)
+    """Names of the model presets in ``configs/models/``."""
+    return preset_names(config_dir("models"))
 
 
 def get_model_config(name: str) -> ModelConfig:
     """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``)."""
-    return ModelConfig.from_dict(load_preset(CONFIG_DIR, name, "model config"))
+    return ModelConfig.from_dict(load_preset(config_dir("models"), name, "model config"))

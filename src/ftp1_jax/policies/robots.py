@@ -22,17 +22,16 @@ returns exactly what the model (and FTP-1's ``FTP1InferenceWrapper``) outputs af
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from ftp1_jax.embodiment import unified
+from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
-CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "robots"
 UNIFIED_DIM = unified.ACTION_DIM
 
 
@@ -184,7 +183,7 @@ IDENTITY = RobotLayout("identity")
 
 def robot_names() -> list[str]:
     """Names of the layouts in ``configs/robots/`` (plus ``identity``)."""
-    return sorted({"identity", *preset_names(CONFIG_DIR)})
+    return sorted({"identity", *preset_names(config_dir("robots"))})
 
 
 def get_robot_layout(name: str | RobotLayout | Mapping[str, Any] | None) -> RobotLayout:
@@ -195,9 +194,10 @@ def get_robot_layout(name: str | RobotLayout | Mapping[str, Any] | None) -> Robo
         return name
     if isinstance(name, Mapping):
         return RobotLayout.from_dict(name)
-    data = load_preset(CONFIG_DIR, name, "robot layout")
+    folder = config_dir("robots")
+    data = load_preset(folder, name, "robot layout")
     data.setdefault("name", name)
-    return RobotLayout.from_dict(data, where=str(CONFIG_DIR / f"{name}.toml"))
+    return RobotLayout.from_dict(data, where=str(folder / f"{name}.toml"))
 
 
 # ---------------------------------------------------------------------------------------------------------

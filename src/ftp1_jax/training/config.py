@@ -21,8 +21,7 @@ from collections.abc import Mapping
 from collections.abc import Sequence
 from typing import Any
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[3]
-CONFIG_DIR = REPO_ROOT / "configs" / "train"
+from ftp1_jax.shared.configs import config_dir as _locate_config_dir
 
 # Where the owner-typed sections come from ("module:attribute"); one line each to re-point.
 SECTION_TYPES: dict[str, str] = {
@@ -189,9 +188,13 @@ def _schema_types(section_types: Mapping[str, type]) -> dict[str, Any]:
 # TOML loading
 
 
-def available_configs(config_dir: pathlib.Path = CONFIG_DIR) -> list[str]:
-    """Names of the TOML configs in `config_dir`."""
-    return sorted(p.stem for p in config_dir.glob("*.toml"))
+def available_configs(config_dir: pathlib.Path | None = None) -> list[str]:
+    """Names of the TOML configs in `config_dir` (default: the located `configs/train/`)."""
+    return sorted(p.stem for p in _train_dir(config_dir).glob("*.toml"))
+
+
+def _train_dir(config_dir: pathlib.Path | None) -> pathlib.Path:
+    return _locate_config_dir("train") if config_dir is None else pathlib.Path(config_dir)
 
 
 def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
@@ -415,9 +418,12 @@ def get_config(
     overrides: Mapping[str, str] | None = None,
     *,
     section_types: Mapping[str, type] | None = None,
-    config_dir: pathlib.Path = CONFIG_DIR,
+    config_dir: pathlib.Path | None = None,
 ) -> TrainConfig:
-    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides, validate."""
+    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides, validate.
+
+    `config_dir` defaults to the located `configs/train/` (`ftp1_jax.shared.configs.config_dir`)."""
+    config_dir = _train_dir(config_dir)
     raw = _load_toml_chain(name, config_dir)
     raw.setdefault("name", name)
     if raw["name"] != name:
@@ -440,7 +446,7 @@ def parse_cli(
     argv: Sequence[str],
     *,
     section_types: Mapping[str, type] | None = None,
-    config_dir: pathlib.Path = CONFIG_DIR,
+    config_dir: pathlib.Path | None = None,
 ) -> TrainConfig:
     """`["--config=NAME", "--a.b=v", ...]` -> TrainConfig."""
     overrides = parse_overrides(argv)
