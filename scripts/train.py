@@ -1,8 +1,9 @@
-"""Train FTP-1: `python scripts/train.py --config=NAME [--field=value ...]` (dotted paths for nested fields).
+"""Train FTP-1: `python scripts/train.py --config=NAME [--field=value ...] [--flag ...]` (dotted paths for
+nested fields; a bare `--flag` sets a boolean field to true, `--flag=false` clears it).
 
 Examples:
   python scripts/train.py --config=ftp1_toy --checkpoint_dir=/tmp/ftp1_toy
-  python scripts/train.py --config=ftp1_toy --checkpoint_dir=/tmp/ftp1_toy --num_train_steps=400 --resume=true
+  python scripts/train.py --config=ftp1_toy --checkpoint_dir=/tmp/ftp1_toy --num_train_steps=400 --resume
 Configs live in configs/train/*.toml; see docs/training.md.
 """
 
@@ -16,6 +17,11 @@ from ftp1_jax.training import train as _train
 
 
 def run(argv: list[str]) -> int:
+    """Parse `argv` (`--help` prints this text and the config names) and train; returns the exit status."""
+    if any(arg in ("-h", "--help") for arg in argv):
+        print(__doc__.strip())
+        print(f"\nconfigs: {', '.join(_config.available_configs())}")
+        return 0
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(asctime)s %(name)s: %(message)s")
     try:
         config = _config.parse_cli(argv)

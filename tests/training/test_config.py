@@ -101,6 +101,38 @@ def test_override_errors_name_the_path():
         _config.parse_overrides(["num_train_steps=3"])
 
 
+def test_bare_flag_sets_a_boolean_field():
+    def cli(*args):
+        return _config.parse_cli(["--config=ftp1_toy", *args], section_types=SECTIONS)
+
+    assert _config.parse_overrides(["--resume", "--a.b=1"]) == {"resume": None, "a.b": "1"}
+    assert cli().resume is False
+    assert cli("--resume").resume is True
+    assert cli("--resume=true").resume is True and cli("--resume=false").resume is False
+    cfg = cli("--overwrite", "--logging.progress_bar=false", "--checkpoint.async_save=false")
+    assert cfg.overwrite is True and cfg.logging.progress_bar is False and cfg.checkpoint.async_save is False
+    assert cli("--logging.tensorboard").logging.tensorboard is True
+    with pytest.raises(_config.ConfigError, match=r"--num_train_steps has no value.*int field.*=VALUE"):
+        cli("--num_train_steps")
+    with pytest.raises(_config.ConfigError, match=r"'resum'.*Did you mean 'resume'"):
+        cli("--resum")
+    with pytest.raises(_config.ConfigError, match="is a section"):
+        cli("--schedule")
+    with pytest.raises(_config.ConfigError, match="given twice"):
+        cli("--resume", "--resume=false")
+    with pytest.raises(_config.ConfigError, match="exclude each other"):
+        cli("--resume", "--overwrite")
+    with pytest.raises(_config.ConfigError, match="--config=NAME is required"):
+        _config.parse_cli(["--config", "--resume"], section_types=SECTIONS)
+
+
+def test_field_type_names_the_annotation():
+    assert _config.field_type("checkpoint.save_interval", section_types=SECTIONS) is int
+    assert _config.field_type("resume", section_types=SECTIONS) is bool
+    with pytest.raises(_config.ConfigError, match=r"'checkpoint\.save_intervall'"):
+        _config.field_type("checkpoint.save_intervall", section_types=SECTIONS)
+
+
 def test_unknown_config_suggests_a_name():
     with pytest.raises(_config.ConfigError, match=r"Did you mean 'ftp1_toy'"):
         _get("ftp1_tyo")

@@ -387,40 +387,63 @@ def _field_type_at(path: Sequence[str], schema: Mapping[str, Any]) -> Any:
     return tp
 
 
-def parse_overrides(args: Sequence[str]) -> dict[str, str]:
-    """`["--a.b=1", ...]` -> `{"a.b": "1"}`; rejects anything else."""
-    out: dict[str, str] = {}
+def parse_overrides(args: Sequence[str]) -> dict[str, str | None]:
+    """`["--a.b=1", "--flag", ...]` -> `{"a.b": "1", "flag": None}`; None marks a bare flag (a boolean field
+    set to true, checked against the schema when applied). Rejects anything else."""
+    out: dict[str, str | None] = {}
     for arg in args:
-        if not arg.startswith("--") or "=" not in arg:
-            raise ConfigError(f"expected an override of the form --field=value, found {arg!r}")
-        key, _, value = arg[2:].partition("=")
+        key, eq, value = arg[2:].partition("=")
+        if not arg.startswith("--") or not key:
+            raise ConfigError(
+                f"expected an override of the form --field=value (or --flag for a boolean field), found {arg!r}"
+            )
         if key in out:
-            raise ConfigError(f"--{key} given twice ({out[key]!r} and {value!r})")
-        out[key] = value
+            given = "a bare flag" if out[key] is None else repr(out[key])
+            raise ConfigError(f"--{key} given twice ({given} and {repr(value) if eq else 'a bare flag'})")
+        out[key] = value if eq else None
     return out
 
 
+def field_type(dotted: str, *, section_types: Mapping[str, type] | None = None) -> Any:
+    """The annotated type of the config field at `dotted` (e.g. `"checkpoint.save_interval"` -> int);
+    an unknown field or a section is a ConfigError."""
+    return _field_type_at(dotted.split("."), _schema_types(resolve_section_types(section_types)))
+
+
+def _is_bool_field(tp: Any) -> bool:
+    if tp is bool:
+        return True
+    args = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else ()
+    return bool(args) and all(a in (bool, type(None)) for a in args)
+
+
 def _apply_overrides(
-    raw: dict[str, Any], overrides: Mapping[str, str], schema: Mapping[str, Any]
+    raw: dict[str, Any], overrides: Mapping[str, str | None], schema: Mapping[str, Any]
 ) -> dict[str, Any]:
     for dotted, text in overrides.items():
         path = dotted.split(".")
         tp = _field_type_at(path, schema)
+        if text is None and not _is_bool_field(tp):
+            raise ConfigError(
+                f"--{dotted} has no value, but {dotted!r} is a {getattr(tp, '__name__', tp)} field, not a "
+                f"boolean; write --{dotted}=VALUE"
+            )
         node = raw
         for key in path[:-1]:
             node = node.setdefault(key, {})
-        node[path[-1]] = _parse_cli_value(text, tp, dotted)
+        node[path[-1]] = True if text is None else _parse_cli_value(text, tp, dotted)
     return raw
 
 
 def get_config(
     name: str,
-    overrides: Mapping[str, str] | None = None,
+    overrides: Mapping[str, str | None] | None = None,
     *,
     section_types: Mapping[str, type] | None = None,
     config_dir: pathlib.Path | None = None,
 ) -> TrainConfig:
-    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides, validate.
+    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides (a None value
+    sets a boolean field to true), validate.
 
     `config_dir` defaults to the located `configs/train/` (`ftp1_jax.shared.configs.config_dir`)."""
     config_dir = _train_dir(config_dir)
@@ -448,7 +471,8 @@ def parse_cli(
     section_types: Mapping[str, type] | None = None,
     config_dir: pathlib.Path | None = None,
 ) -> TrainConfig:
-    """`["--config=NAME", "--a.b=v", ...]` -> TrainConfig."""
+    """`["--config=NAME", "--a.b=v", "--flag", ...]` -> TrainConfig; a bare `--flag` sets a boolean field to
+    true (`--flag=true` / `--flag=false` work too), a bare flag on any other field is a ConfigError."""
     overrides = parse_overrides(argv)
     name = overrides.pop("config", None)
     if not name:
