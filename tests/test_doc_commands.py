@@ -44,11 +44,22 @@ class DocCommand:
 
 
 def _fragments(path: pathlib.Path) -> list[tuple[int, str, bool]]:
-    """(line number, text, fenced) of every fenced code line (continuations joined) and inline code span."""
+    """(line number, text, fenced) of every fenced code line (continuations joined) and inline code span (a
+    span may run over a line break inside a paragraph)."""
     out: list[tuple[int, str, bool]] = []
     fenced, pending, start = False, "", 0
+    prose: list[tuple[int, str]] = []
+
+    def flush_prose() -> None:
+        if prose:
+            first, text = prose[0][0], "\n".join(line for _, line in prose)
+            for m in re.finditer(r"`([^`]+)`", text):
+                out.append((first + text.count("\n", 0, m.start()), m.group(1).replace("\n", " "), False))
+            prose.clear()
+
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if line.lstrip().startswith("```"):
+            flush_prose()
             fenced = not fenced
             continue
         if fenced:
@@ -59,8 +70,11 @@ def _fragments(path: pathlib.Path) -> list[tuple[int, str, bool]]:
                 continue
             out.append((start, pending + line, True))
             pending = ""
+        elif line.strip():
+            prose.append((n, line))
         else:
-            out.extend((n, span, False) for span in re.findall(r"`([^`]+)`", line))
+            flush_prose()
+    flush_prose()
     return out
 
 
