@@ -6,7 +6,13 @@ import os
 import numpy as np
 import pytest
 import zarr
+from numcodecs.compat import ensure_ndarray
 
+from ftp1_jax.data.codecs import BLOSC_DISK
+from ftp1_jax.data.codecs import JPEG2K
+from ftp1_jax.data.codecs import JPEGXL
+from ftp1_jax.data.codecs import get_codec
+from ftp1_jax.data.codecs import is_lossy_image_codec
 from ftp1_jax.data.codecs import register_image_codecs
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
@@ -136,3 +142,37 @@ def test_reader_errors_name_file_key_and_frames(tmp_path):
         ZarrEpisodeReader(path)
     with pytest.raises(DataError, match=r"no \.zgroup"):
         ZarrEpisodeReader(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        JPEGXL,
+        {"id": "imagecodecs_jpegxl"},
+        {"id": "imagecodecs_jpegxl", "lossless": True, "distance": 0.3},
+        JPEG2K,
+        {"id": "imagecodecs_jpeg2k"},
+        {"id": "imagecodecs_jpeg2k", "reversible": False},
+        {"id": "imagecodecs_jpeg2k", "level": 50, "reversible": True},
+        {"id": "imagecodecs_jpeg", "level": 95},
+        BLOSC_DISK,
+    ],
+    ids=str,
+)
+def test_is_lossy_image_codec_matches_a_round_trip(config):
+    """The flag that the parity tests use to allow one uint8 step is what the codec really does."""
+    rng = np.random.default_rng(3)
+    y, x = np.mgrid[:48, :64]
+    img = np.stack([(3 * x + y) % 256, (4 * y) % 256, (x * y) % 256], -1) // 2
+    img = (img + rng.integers(0, 40, img.shape)).astype(np.uint8)
+    codec = get_codec(config)
+    back = ensure_ndarray(codec.decode(codec.encode(img))).view(np.uint8).reshape(img.shape)
+    assert is_lossy_image_codec(config) == (not np.array_equal(back, img)), config
+
+
+def test_reader_flags_the_lossy_keys_of_the_fixture(basic_fixture):
+    r = ZarrEpisodeReader(basic_fixture / "data" / "BimanualDex" / "pour_cup.zarr")
+    assert [k for k in r.keys if r.is_lossy(k)] == ["camera_ego_rgb"]
+    g = ZarrEpisodeReader(basic_fixture / "data" / "GripperSim" / "lift_block_all.zarr")
+    assert not any(g.is_lossy(k) for k in g.keys)
+    assert not is_lossy_image_codec(None)

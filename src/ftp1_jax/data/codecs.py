@@ -8,6 +8,7 @@ identical decoders.
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
 from typing import Any
 
 import numcodecs
@@ -36,6 +37,42 @@ JPEGXL: dict[str, Any] = {
 JPEG2K: dict[str, Any] = {"id": "imagecodecs_jpeg2k", "level": 50}
 
 IMAGE_CODECS: dict[str, dict[str, Any] | None] = {"jpegxl": JPEGXL, "jpeg2k": JPEG2K, "none": None}
+
+# imagecodecs ids of image codecs that have a lossy mode and are lossless only when the config says so.
+_LOSSLESS_ONLY_IF_FLAGGED = frozenset(
+    {
+        "imagecodecs_jpeg",
+        "imagecodecs_avif",
+        "imagecodecs_heif",
+        "imagecodecs_jpegxr",
+        "imagecodecs_jpegxs",
+        "imagecodecs_webp",
+    }
+)
+
+
+def is_lossy_image_codec(config: Mapping[str, Any] | None) -> bool:
+    """Whether a ``.zarray`` compressor/filter config is a lossy image codec.
+
+    A lossy stream is not bit-stable across CPUs: its decoder (libjxl, OpenJPEG, libjpeg, ...) picks SIMD
+    code paths at run time, so a decoded uint8 pixel may differ by one step between machines (e.g. with and
+    without AVX-512). Lossless streams decode to the encoded bytes everywhere. The rules follow imagecodecs'
+    numcodecs classes: JPEG XL is lossy only with ``"lossless": false`` (its default is lossless); JPEG 2000
+    is lossy with a ``level`` (a compression rate) or ``"reversible": false``; JPEG, AVIF, HEIF, JPEG XR,
+    JPEG XS and WebP count as lossy unless ``"lossless": true`` (an option of JPEG and WebP only).
+    Everything else (Blosc, zlib, numcodecs' filters, ...) decodes to the same values on every CPU and is
+    not flagged.
+    """
+    if not config:
+        return False
+    codec_id = str(config.get("id", ""))
+    if codec_id == "imagecodecs_jpegxl":
+        return config.get("lossless") is False
+    if codec_id == "imagecodecs_jpeg2k":
+        return bool(config.get("level")) or config.get("reversible") is False
+    if codec_id in _LOSSLESS_ONLY_IF_FLAGGED:
+        return config.get("lossless") is not True
+    return False
 
 
 @functools.cache

@@ -28,6 +28,7 @@ import numpy as np
 from ftp1_jax.data.codecs import BLOSC_DISK
 from ftp1_jax.data.codecs import IMAGE_CODECS
 from ftp1_jax.data.codecs import get_codec
+from ftp1_jax.data.codecs import is_lossy_image_codec
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
 
@@ -287,6 +288,12 @@ class ZarrEpisodeReader:
     def compressor(self, key: str) -> dict | None:
         """The ``.zarray`` compressor config of ``data/<key>``."""
         return self._array(key).compressor_config
+
+    def is_lossy(self, key: str) -> bool:
+        """Whether ``data/<key>`` is stored with a lossy image codec (compressor or filter); its decoded
+        values may then differ by one uint8 step between CPUs (``codecs.is_lossy_image_codec``)."""
+        arr = self._array(key)
+        return any(is_lossy_image_codec(c) for c in (arr.compressor_config, *arr.filter_configs))
 
     def chunks(self, key: str) -> tuple[int, ...]:
         return self._array(key).chunks
