@@ -87,13 +87,11 @@ def make_tokenizer_key(sensor: str, tactile_type: str, per_area_shape: Sequence[
 
 
 def default_config_dirs() -> list[pathlib.Path]:
-    """``configs/sensors`` of the repository (found above this file), plus ``$FTP1_SENSOR_CONFIG_DIRS``."""
-    dirs: list[pathlib.Path] = []
-    for parent in pathlib.Path(__file__).resolve().parents:
-        cand = parent / "configs" / "sensors"
-        if cand.is_dir():
-            dirs.append(cand)
-            break
+    """The ``sensors`` config folder (``shared.configs.config_dir``: packaged, or ``$FTP1_CONFIG_DIR/sensors``),
+    plus ``$FTP1_SENSOR_CONFIG_DIRS``."""
+    from ftp1_jax.shared.configs import config_dir
+
+    dirs: list[pathlib.Path] = [config_dir("sensors")]
     extra = os.environ.get("FTP1_SENSOR_CONFIG_DIRS", "")
     dirs.extend(pathlib.Path(p) for p in extra.split(os.pathsep) if p)
     return dirs

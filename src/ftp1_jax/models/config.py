@@ -13,11 +13,11 @@ Variants are the same code with different parts switched on:
 from __future__ import annotations
 
 import dataclasses
-import pathlib
 from typing import Any
 
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
+from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
@@ -26,7 +26,6 @@ VARIANTS = ("pi0", "pi05", "ftp1", "tactile_vla")
 # the encoder tokens without a projection), then the optional trunk keys (default: the encoder's value).
 T3_KEYS = ("width", "num_heads", "mlp_dim", "encoder_depth", "trunk_depth", "patch")
 T3_OPTIONAL_KEYS = ("trunk_num_heads", "trunk_mlp_dim")
-CONFIG_DIR = pathlib.Path(__file__).resolve().parents[3] / "configs" / "models"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,9 +209,10 @@ def _check_t3(t3: dict) -> None:
 
 
 def model_config_names() -> list[str]:
-    return preset_names(CONFIG_DIR)
+    """Names of the model presets in ``configs/models/``."""
+    return preset_names(config_dir("models"))
 
 
 def get_model_config(name: str) -> ModelConfig:
     """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``)."""
-    return ModelConfig.from_dict(load_preset(CONFIG_DIR, name, "model config"))
+    return ModelConfig.from_dict(load_preset(config_dir("models"), name, "model config"))
