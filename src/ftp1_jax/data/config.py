@@ -74,6 +74,7 @@ class DataConfig:
     proprioception_joint_rep: str = "abs"
     action_joint_rep: str = "mix"
     image_size: tuple[int, int] = (224, 224)
+    tactile_image_size: tuple[int, int] = (224, 224)  # image tactile areas are resized to this (FTP-1: 224)
     use_domain_condition: bool = False
     strict_sensors: bool = False  # True: unregistered / mismatched tactile sensors are errors (SampleSpec)
     norm_type: str = "zscore"
@@ -89,7 +90,7 @@ class DataConfig:
     def __post_init__(self) -> None:
         doms = tuple(d if isinstance(d, DomainConfig) else DomainConfig(**d) for d in self.domains)
         object.__setattr__(self, "domains", doms)
-        for name in ("state_history", "image_history", "tactile_history", "image_size"):
+        for name in ("state_history", "image_history", "tactile_history", "image_size", "tactile_image_size"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.norm_type not in ("zscore", "quantile"):
             raise ValueError(f"DataConfig.norm_type must be 'zscore' or 'quantile', found {self.norm_type!r}")
@@ -166,6 +167,7 @@ class DataConfig:
             tactile_history=self.tactile_history,
             use_domain_condition=self.use_domain_condition,
             image_size=self.image_size,
+            tactile_image_size=self.tactile_image_size,
             strict_sensors=self.strict_sensors,
         )
 

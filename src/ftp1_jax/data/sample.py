@@ -57,6 +57,8 @@ class SampleSpec:
     ``*_history`` are FTP-1's ``*_down_sample_steps``: frame offsets into the past, one per extra history
     frame (empty = history off, the released setting). ``image_size`` (h, w): cameras stored at another size
     are resized bilinearly (FTP-1 never resizes cameras and its training transform rejects non-224 frames).
+    ``tactile_image_size`` (h, w): the size every image-type tactile area is resized to (FTP-1: 224 x 224, the
+    default; a toy model with a small T3 encoder can train on the pads' own size).
     ``strict_sensors``: a tactile sensor missing from the registry, or registered with another type or per-area
     shape, is a ``DataError`` instead of a warning (off: the data defines the sensor, as in FTP-1).
     """
@@ -72,6 +74,7 @@ class SampleSpec:
     tactile_history: tuple[int, ...] = ()
     use_domain_condition: bool = False
     image_size: tuple[int, int] = (224, 224)
+    tactile_image_size: tuple[int, int] = (TACTILE_IMAGE_SIZE, TACTILE_IMAGE_SIZE)
     strict_sensors: bool = False
 
     def __post_init__(self) -> None:
@@ -90,10 +93,11 @@ class SampleSpec:
                 raise ValueError(
                     f"SampleSpec.{name} must be one of {JOINT_REPS}, found {getattr(self, name)!r}"
                 )
-        for name in ("state_history", "image_history", "tactile_history", "image_size"):
+        for name in ("state_history", "image_history", "tactile_history", "image_size", "tactile_image_size"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
-        if len(self.image_size) != 2 or min(self.image_size) < 1:
-            raise ValueError(f"SampleSpec.image_size must be (h, w), found {self.image_size}")
+        for name in ("image_size", "tactile_image_size"):
+            if len(getattr(self, name)) != 2 or min(getattr(self, name)) < 1:
+                raise ValueError(f"SampleSpec.{name} must be (h, w), found {getattr(self, name)}")
 
     @property
     def state_frames(self) -> int:
@@ -336,7 +340,7 @@ def _side_block(
                 f"tactile areas must be in 0..23, found {areas.tolist()}: {view.loc(companions['area'], tt)}"
             )
         if ttype == "image":
-            values = _resize_tactile_images(values, view, key, tt)
+            values = _resize_tactile_images(values, view, key, tt, spec.tactile_image_size)
         elif ttype not in sensor_registry.TACTILE_TYPES:
             raise DataError(
                 f"tactile type must be one of {sensor_registry.TACTILE_TYPES}, found {ttype!r}: {view.loc(companions['type'], tt)}"
@@ -358,21 +362,24 @@ def _side_block(
     return states, actions, mask, tactile
 
 
-def _resize_tactile_images(values: np.ndarray, view: _EpisodeView, key: str, t: int) -> np.ndarray:
-    """(T, N, H, W) or (T, N, H, W, 3) -> (T, N, 224, 224, 3), OpenCV bilinear per area."""
+def _resize_tactile_images(
+    values: np.ndarray, view: _EpisodeView, key: str, t: int, size: tuple[int, int]
+) -> np.ndarray:
+    """(T, N, H, W) or (T, N, H, W, 3) -> (T, N, h, w, 3) for ``size`` (h, w) (FTP-1: 224 x 224), OpenCV
+    bilinear per area."""
     if values.ndim == 4:
         values = np.repeat(values[..., None], 3, axis=-1)
     if values.ndim != 5 or values.shape[-1] != 3:
         raise DataError(
             f"image tactile areas must be (H, W) or (H, W, 3), found {values.shape[2:]}: {view.loc(key, t)}"
         )
-    s = TACTILE_IMAGE_SIZE
-    if values.shape[2:4] == (s, s):
-        return values  # already 224x224 (``values`` is a fresh array, so no copy is needed)
-    out = np.empty((*values.shape[:2], s, s, 3), dtype=values.dtype)
+    h, w = size
+    if values.shape[2:4] == (h, w):
+        return values  # already at size (``values`` is a fresh array, so no copy is needed)
+    out = np.empty((*values.shape[:2], h, w, 3), dtype=values.dtype)
     for i in range(values.shape[0]):
         for j in range(values.shape[1]):
-            out[i, j] = resize_linear(values[i, j], s, s)
+            out[i, j] = resize_linear(values[i, j], h, w)
     return out
 
 
