@@ -8,6 +8,10 @@ Built-in stand-ins (no checkpoint; for protocol tests and driving the simulator,
 
 Ctrl-C (SIGINT) or SIGTERM closes every connection and exits with status 0. `GET /healthz` answers 200.
 Port 0 picks a free port; the bound address is printed as `serving on ws://HOST:PORT`.
+
+The server binds 127.0.0.1 unless `--host 0.0.0.0` is given. `--api-key KEY` (or the environment variable
+FTP1_POLICY_API_KEY) makes the handshake require `Authorization: Api-Key KEY` (openpi-client's header).
+`--max-request-mb`, `--max-queue` and `--idle-timeout` bound frames, waiting requests and idle connections.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import pathlib
 import sys
 
@@ -22,8 +27,13 @@ from ftp1_jax.policies.base import BasePolicy
 from ftp1_jax.serving.builtin_policies import EchoPolicy
 from ftp1_jax.serving.builtin_policies import RandomPolicy
 from ftp1_jax.serving.builtin_policies import builtin_input_spec
+from ftp1_jax.serving.server import DEFAULT_HOST
+from ftp1_jax.serving.server import DEFAULT_IDLE_TIMEOUT_S
+from ftp1_jax.serving.server import DEFAULT_MAX_QUEUE
+from ftp1_jax.serving.server import DEFAULT_MAX_REQUEST_BYTES
 from ftp1_jax.serving.server import WebsocketPolicyServer
 
+API_KEY_ENV = "FTP1_POLICY_API_KEY"
 _POLICY_MODULE = "ftp1_jax.policies.policy"
 
 
@@ -82,8 +92,35 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--domain", help="data domain (embodiment) whose norm stats and tactile config to use"
     )
-    parser.add_argument("--host", default="0.0.0.0", help="interface to bind (default: all)")
+    parser.add_argument(
+        "--host",
+        default=DEFAULT_HOST,
+        help=f"interface to bind (default {DEFAULT_HOST}, loopback only; 0.0.0.0 serves the network)",
+    )
     parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
+    parser.add_argument(
+        "--api-key",
+        default=None,
+        help=f"require 'Authorization: Api-Key KEY' on the handshake (default: ${API_KEY_ENV} if set)",
+    )
+    parser.add_argument(
+        "--max-request-mb",
+        type=float,
+        default=DEFAULT_MAX_REQUEST_BYTES / 2**20,
+        help="largest request frame in MiB; a larger one closes its connection (code 1009)",
+    )
+    parser.add_argument(
+        "--max-queue",
+        type=int,
+        default=DEFAULT_MAX_QUEUE,
+        help="most requests waiting for the policy; more get a Busy error reply",
+    )
+    parser.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=DEFAULT_IDLE_TIMEOUT_S,
+        help="seconds a connection may sit idle between requests before it is closed (0 = no limit)",
+    )
     parser.add_argument(
         "--state-key", default="state", help="built-in policies: observation key of the state"
     )
@@ -101,8 +138,19 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if args.max_request_mb <= 0:
+        raise SystemExit(f"serve_policy: --max-request-mb must be > 0, found {args.max_request_mb}")
+    api_key = args.api_key if args.api_key is not None else os.environ.get(API_KEY_ENV) or None
     policy = build_policy(args)
-    server = WebsocketPolicyServer(policy, args.host, args.port)
+    server = WebsocketPolicyServer(
+        policy,
+        args.host,
+        args.port,
+        api_key=api_key,
+        max_request_bytes=round(args.max_request_mb * 2**20),
+        max_queue=args.max_queue,
+        idle_timeout=args.idle_timeout or None,
+    )
     server.run(on_ready=lambda host, port: print(f"serving on ws://{host}:{port}", flush=True))
     logging.getLogger("ftp1_jax.serving").info("policy server stopped")
     return 0

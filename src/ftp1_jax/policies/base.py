@@ -256,13 +256,31 @@ def _check_array(key: str, spec: ArraySpec, value: Any) -> Problem | None:
     ok_shape = len(shape) == len(spec.shape) and all(w is None or w == s for w, s in zip(spec.shape, shape))
     ok_dtype = value.dtype.name in spec.dtypes
     if ok_shape and ok_dtype:
-        return None
+        return _check_finite(key, value)
     wrong = []
     if not ok_shape:
         wrong.append(f"expected shape {spec.describe_shape()}, found {shape}")
     if not ok_dtype:
         wrong.append(f"expected dtype {'|'.join(spec.dtypes)}, found {value.dtype.name}")
     return Problem(key, "; ".join(wrong) + f" ({_describe(value)})")
+
+
+def _check_finite(key: str, value: np.ndarray | np.generic) -> Problem | None:
+    """NaN or inf in a float array is a problem naming how many and where (the first few flat indices)."""
+    if value.dtype.kind != "f":
+        return None
+    bad = ~np.isfinite(value)
+    if not bad.any():
+        return None
+    where = np.flatnonzero(bad)
+    n_nan = int(np.isnan(value).sum())
+    at = [tuple(int(i) for i in np.unravel_index(flat, np.shape(value))) for flat in where[:5]]
+    more = ", ..." if where.size > 5 else ""
+    return Problem(
+        key,
+        f"expected finite values, found {n_nan} NaN and {where.size - n_nan} inf at indices "
+        f"{', '.join(map(str, at))}{more} ({_describe(value)})",
+    )
 
 
 def _check_string(key: str, spec: StringSpec, value: Any) -> Problem | None:
@@ -286,7 +304,8 @@ def validate_observation(obs: Mapping[str, Any], spec: PolicyInputSpec) -> None:
     """Check ``obs`` against ``spec``; raise ``InputValidationError`` listing every problem, else return None.
 
     Checks: the observation is a dict with str keys; every required key is present; no unknown keys unless
-    ``spec.allow_extra``; arrays have the expected rank, fixed dims and dtype; strings are among ``choices``.
+    ``spec.allow_extra``; arrays have the expected rank, fixed dims and dtype; float arrays hold no NaN or
+    inf; strings are among ``choices``.
     """
     flat = flatten_observation(obs)
     problems: list[Problem] = []

@@ -18,6 +18,8 @@ from websockets.sync.client import connect
 from ftp1_jax.policies.base import PolicyInputSpec
 from ftp1_jax.policies.base import validate_observation
 from ftp1_jax.serving import msgpack_numpy
+from ftp1_jax.serving.protocol import API_KEY_HEADER
+from ftp1_jax.serving.protocol import API_KEY_SCHEME
 from ftp1_jax.serving.protocol import INPUT_SPEC_METADATA_KEY
 from ftp1_jax.serving.protocol import ServerError
 from ftp1_jax.serving.protocol import is_error_reply
@@ -31,7 +33,9 @@ class WebsocketClientPolicy:
     Args:
       host: server host, or a full ``ws://`` / ``wss://`` URI (then ``port`` is ignored).
       port: server port.
-      api_key: sent as ``Authorization: Api-Key <key>`` (as openpi-client does); our server ignores it.
+      api_key: sent as ``Authorization: Api-Key <key>`` (as openpi-client does); a server started with an
+        API key refuses a handshake without it (HTTP 401), and the client then raises ``PermissionError`` at
+        once instead of retrying.
       connect_timeout: keep retrying the connection for this many seconds before raising ``ConnectionError``
         (openpi-client retries forever; a robot loop usually prefers a bounded wait).
       retry_interval: seconds between connection attempts.
@@ -79,7 +83,7 @@ class WebsocketClientPolicy:
         self._request_timeout = request_timeout
 
     def _connect(self, timeout: float, retry_interval: float) -> tuple[ClientConnection, dict]:
-        headers = {"Authorization": f"Api-Key {self._api_key}"} if self._api_key else None
+        headers = {API_KEY_HEADER: f"{API_KEY_SCHEME} {self._api_key}"} if self._api_key else None
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -95,6 +99,11 @@ class WebsocketClientPolicy:
                 )
                 break
             except (OSError, websockets.InvalidHandshake, TimeoutError) as exc:
+                if isinstance(exc, websockets.InvalidStatus) and exc.response.status_code == 401:
+                    raise PermissionError(
+                        f"WebsocketClientPolicy: {self._uri} refused the connection (HTTP 401): "
+                        f"{'wrong' if self._api_key else 'no'} API key; pass api_key=KEY"
+                    ) from exc
                 if time.monotonic() + retry_interval > deadline:
                     raise ConnectionError(
                         f"WebsocketClientPolicy: no policy server at {self._uri} after {timeout} s "

@@ -22,6 +22,8 @@ from typing import Any
 ERROR_KEY = "error"
 TIMING_KEY = "server_timing"
 INPUT_SPEC_METADATA_KEY = "input_spec"  # where the server puts PolicyInputSpec.to_dict() in its metadata
+API_KEY_HEADER = "Authorization"  # openpi-client sends "Authorization: Api-Key <key>" on the handshake
+API_KEY_SCHEME = "Api-Key"
 
 
 class ErrorType(enum.StrEnum):
@@ -31,6 +33,7 @@ class ErrorType(enum.StrEnum):
     VALIDATION = "ValidationError"  # the observation does not match the policy input spec
     INFERENCE = "InferenceError"  # policy.infer raised, or returned something that cannot be sent back
     INTERNAL = "InternalError"  # the server itself failed on this request (a bug; please report it)
+    BUSY = "Busy"  # max_queue requests already wait for the policy; retry later
 
 
 def error_reply(

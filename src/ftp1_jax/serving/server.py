@@ -3,12 +3,18 @@
 ``policy.infer`` runs on a single worker thread, so the event loop keeps accepting connections, answering
 ``/healthz`` and keepalive pings while the (non re-entrant) JAX policy works; requests from several clients
 queue for that worker. Malformed requests get an error reply and the connection stays open.
+
+Bounds: the server binds loopback unless told otherwise; with an API key the handshake needs openpi-client's
+``Authorization: Api-Key <key>`` header (else HTTP 401); a frame larger than ``max_request_bytes`` closes its
+connection with code 1009 before the frame is read; at most ``max_queue`` requests wait for the worker (more
+get a ``Busy`` error reply at once); a connection idle for ``idle_timeout`` seconds is closed.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import hmac
 import http
 import logging
 import signal
@@ -22,6 +28,7 @@ from typing import Any
 import websockets
 from websockets.asyncio.server import ServerConnection
 from websockets.asyncio.server import serve
+from websockets.frames import CloseCode
 from websockets.http11 import Request
 from websockets.http11 import Response
 
@@ -29,6 +36,8 @@ from ftp1_jax.policies.base import BasePolicy
 from ftp1_jax.policies.base import InputValidationError
 from ftp1_jax.policies.base import validate_observation
 from ftp1_jax.serving import msgpack_numpy
+from ftp1_jax.serving.protocol import API_KEY_HEADER
+from ftp1_jax.serving.protocol import API_KEY_SCHEME
 from ftp1_jax.serving.protocol import INPUT_SPEC_METADATA_KEY
 from ftp1_jax.serving.protocol import TIMING_KEY
 from ftp1_jax.serving.protocol import ErrorType
@@ -37,12 +46,21 @@ from ftp1_jax.serving.protocol import error_reply
 logger = logging.getLogger("ftp1_jax.serving")
 
 HEALTH_PATH = "/healthz"
+DEFAULT_HOST = "127.0.0.1"  # loopback: serving to the network is an explicit choice (host="0.0.0.0")
+DEFAULT_MAX_REQUEST_BYTES = 64 * 2**20
+DEFAULT_MAX_QUEUE = 16
+DEFAULT_IDLE_TIMEOUT_S = 600.0
+# websockets buffers up to this many received frames per connection before it stops reading the socket
+# (TCP back-pressure); with max_request_bytes it bounds what one pipelining client can make us hold.
+_FRAME_BUFFER = (2, 1)
 
 
-def _health_check(connection: ServerConnection, request: Request) -> Response | None:
-    if request.path == HEALTH_PATH:
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None
+def api_key_matches(header: str | None, api_key: str) -> bool:
+    """Whether an ``Authorization`` header value is ``"Api-Key <api_key>"``, compared in constant time."""
+    if header is None:
+        return False
+    expected = f"{API_KEY_SCHEME} {api_key}".encode()
+    return hmac.compare_digest(header.encode("utf-8", "surrogateescape"), expected)
 
 
 class WebsocketPolicyServer:
@@ -50,22 +68,57 @@ class WebsocketPolicyServer:
 
     Args:
       policy: the policy; ``policy.input_spec`` (if not ``None``) validates every request.
-      host: interface to bind (``"0.0.0.0"`` for all, ``"127.0.0.1"`` for loopback only).
+      host: interface to bind (``"127.0.0.1"``, the default, for loopback only; ``"0.0.0.0"`` for all).
       port: TCP port; ``0`` picks a free one (read it from ``port`` once the server is ready).
       metadata: sent to clients on connect; defaults to ``policy.metadata``. The input spec is added under
         ``"input_spec"`` unless that key is already there.
       send_tracebacks: include the server-side traceback in ``InferenceError`` replies.
+      api_key: when set, the websocket handshake must carry ``Authorization: Api-Key <api_key>`` (what
+        openpi-client's ``WebsocketClientPolicy(..., api_key=...)`` sends); otherwise it is refused with HTTP
+        401 and logged. ``/healthz`` stays open.
+      max_request_bytes: largest request frame accepted; a larger one closes its connection with code 1009
+        (message too big) as soon as its header arrives, before the payload is read.
+      max_queue: most requests waiting for the policy worker (besides the one running); a request beyond
+        that gets a ``Busy`` error reply at once.
+      idle_timeout: seconds a connection may wait between requests before the server closes it (code 1000,
+        reason ``"idle timeout"``); ``None`` for no limit.
     """
 
     def __init__(
         self,
         policy: BasePolicy,
-        host: str = "0.0.0.0",
+        host: str = DEFAULT_HOST,
         port: int = 8000,
         *,
         metadata: Mapping[str, Any] | None = None,
         send_tracebacks: bool = True,
+        api_key: str | None = None,
+        max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
+        max_queue: int = DEFAULT_MAX_QUEUE,
+        idle_timeout: float | None = DEFAULT_IDLE_TIMEOUT_S,
     ):
+        if api_key is not None and (
+            not isinstance(api_key, str) or not api_key or api_key != api_key.strip()
+        ):
+            raise ValueError(
+                "WebsocketPolicyServer: api_key must be a non-empty str without surrounding whitespace "
+                f"(found {type(api_key).__name__} of length {len(api_key) if isinstance(api_key, str) else '-'})"
+            )
+        if not isinstance(max_request_bytes, int) or max_request_bytes < 1:
+            raise ValueError(
+                f"WebsocketPolicyServer: max_request_bytes must be a positive int, found {max_request_bytes!r}"
+            )
+        if not isinstance(max_queue, int) or max_queue < 0:
+            raise ValueError(f"WebsocketPolicyServer: max_queue must be an int >= 0, found {max_queue!r}")
+        if idle_timeout is not None and not idle_timeout > 0:
+            raise ValueError(
+                f"WebsocketPolicyServer: idle_timeout must be > 0 seconds or None, found {idle_timeout!r}"
+            )
+        self._api_key = api_key
+        self._max_request_bytes = max_request_bytes
+        self._max_queue = max_queue
+        self._idle_timeout = idle_timeout
+        self._in_flight = 0  # requests handed to the worker and not yet answered (event-loop thread only)
         self._policy = policy
         self._host = host
         self._requested_port = port
@@ -106,11 +159,21 @@ class WebsocketPolicyServer:
                 self._host,
                 self._requested_port,
                 compression=None,
-                max_size=None,
-                process_request=_health_check,
+                max_size=self._max_request_bytes,
+                max_queue=_FRAME_BUFFER,
+                process_request=self._process_request,
             ) as server:
                 self._port = int(next(iter(server.sockets)).getsockname()[1])
-                logger.info("policy server listening on ws://%s:%d", self._host, self._port)
+                logger.info(
+                    "policy server listening on ws://%s:%d (api key %s, max request %d bytes, max queue %d, "
+                    "idle timeout %s)",
+                    self._host,
+                    self._port,
+                    "required" if self._api_key else "off",
+                    self._max_request_bytes,
+                    self._max_queue,
+                    "off" if self._idle_timeout is None else f"{self._idle_timeout:g} s",
+                )
                 if on_ready is not None:
                     on_ready(self._host, self._port)
                 await stop.wait()
@@ -150,13 +213,41 @@ class WebsocketPolicyServer:
 
         asyncio.run(main())
 
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        """``/healthz`` answers 200; with an API key, a handshake without the right header gets 401."""
+        if request.path == HEALTH_PATH:
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._api_key is not None:
+            header = request.headers.get(API_KEY_HEADER)
+            if not api_key_matches(header, self._api_key):
+                logger.warning(
+                    "refused a connection from %s: %s API key (HTTP 401)",
+                    connection.remote_address,
+                    "missing" if header is None else "wrong",
+                )
+                response = connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED,
+                    f"missing or wrong API key: send the header '{API_KEY_HEADER}: {API_KEY_SCHEME} <key>'\n",
+                )
+                response.headers["WWW-Authenticate"] = API_KEY_SCHEME
+                return response
+        return None
+
     async def _handle_connection(self, ws: ServerConnection) -> None:
         logger.info("connection from %s opened", ws.remote_address)
         try:
             await ws.send(self._metadata_frame)
             prev_total_ms: float | None = None
             while True:
-                message = await ws.recv()
+                try:
+                    async with asyncio.timeout(self._idle_timeout):
+                        message = await ws.recv()  # cancelling recv loses no data (websockets docs)
+                except TimeoutError:
+                    logger.info(
+                        "connection from %s idle for %g s; closing it", ws.remote_address, self._idle_timeout
+                    )
+                    await ws.close(CloseCode.NORMAL_CLOSURE, "idle timeout")
+                    return
                 start = time.perf_counter()
                 try:
                     reply = await self._answer(message)
@@ -173,8 +264,13 @@ class WebsocketPolicyServer:
                     reply.setdefault(TIMING_KEY, {})["prev_total_ms"] = prev_total_ms
                 await ws.send(self._pack_reply(reply))
                 prev_total_ms = (time.perf_counter() - start) * 1000.0
-        except websockets.ConnectionClosed:
-            pass
+        except websockets.ConnectionClosed as exc:
+            if exc.sent is not None and exc.sent.code == CloseCode.MESSAGE_TOO_BIG:
+                logger.warning(
+                    "closed the connection from %s (code 1009): a request frame exceeded max_request_bytes=%d",
+                    ws.remote_address,
+                    self._max_request_bytes,
+                )
         finally:
             logger.info("connection from %s closed", ws.remote_address)
 
@@ -200,6 +296,12 @@ class WebsocketPolicyServer:
                 return error_reply(ErrorType.VALIDATION, str(exc), key=exc.key)
 
         assert self._executor is not None
+        if self._in_flight > self._max_queue:  # one in-flight request runs, the others wait
+            return error_reply(
+                ErrorType.BUSY,
+                f"the server is busy: {self._in_flight - 1} requests already wait for the policy "
+                f"(max_queue={self._max_queue}); retry later",
+            )
         submitted = time.perf_counter()
         try:
             future = asyncio.get_running_loop().run_in_executor(
@@ -209,6 +311,7 @@ class WebsocketPolicyServer:
             if self._stopping:
                 return None
             raise
+        self._in_flight += 1
         try:
             output, queue_ms, infer_ms = await future
         except asyncio.CancelledError:  # dropped from the queue because we are stopping
@@ -222,6 +325,8 @@ class WebsocketPolicyServer:
                 f"policy.infer raised {type(exc).__name__}: {exc}",
                 traceback=traceback.format_exc() if self._send_tracebacks else None,
             )
+        finally:
+            self._in_flight -= 1
         if not isinstance(output, Mapping):
             return error_reply(
                 ErrorType.INFERENCE, f"policy.infer returned {type(output).__name__}, expected a dict"
