@@ -111,9 +111,13 @@ def test_nan_and_inf_inputs_are_validation_errors_naming_the_key(server, policy,
             with pytest.raises(ServerError) as info:
                 client.infer(obs)
             assert info.value.type == "ValidationError" and info.value.key == "state"
-            kind = "2 NaN and 0 inf" if np.isnan(bad) else "0 NaN and 2 inf"
-            assert "expected finite values" in info.value.message and kind in info.value.message
-            assert "at indices (5,), (7,)" in info.value.message
+            kind = "2 NaN, 0 inf" if np.isnan(bad) else "0 NaN, 2 inf"
+            assert f"non-finite values at [5, 7] ({kind}; expected finite values" in info.value.message
+        obs = obs_factory(0)
+        obs["images"]["camera_main_rgb"] = obs["images"]["camera_main_rgb"].astype(np.float32)
+        with pytest.raises(ServerError) as info:  # uint8 images cannot hold NaN; the dtype check comes first
+            client.infer(obs)
+        assert "expected dtype uint8, found float32" in info.value.message
     assert policy.calls == 0
 
 

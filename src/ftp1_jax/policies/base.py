@@ -274,12 +274,15 @@ def _check_finite(key: str, value: np.ndarray | np.generic) -> Problem | None:
         return None
     where = np.flatnonzero(bad)
     n_nan = int(np.isnan(value).sum())
-    at = [tuple(int(i) for i in np.unravel_index(flat, np.shape(value))) for flat in where[:5]]
-    more = ", ..." if where.size > 5 else ""
+    if np.ndim(value) == 1:
+        at = [int(i) for i in where[:5]]
+    else:
+        at = [tuple(int(i) for i in np.unravel_index(flat, np.shape(value))) for flat in where[:5]]
+    listed = ", ".join(map(str, at)) + (", ..." if where.size > 5 else "")
     return Problem(
         key,
-        f"expected finite values, found {n_nan} NaN and {where.size - n_nan} inf at indices "
-        f"{', '.join(map(str, at))}{more} ({_describe(value)})",
+        f"non-finite values at [{listed}] ({n_nan} NaN, {where.size - n_nan} inf; expected finite values; "
+        f"{_describe(value)})",
     )
 
 
