@@ -85,6 +85,7 @@ class DataConfig:
     tactile_images_on_device: bool = True
     num_read_threads: int = 0
     prefetch: int = 2
+    on_bad_sample: str = "raise"  # "raise": a DataError stops training; "skip": drop it, count it
 
     def __post_init__(self) -> None:
         doms = tuple(d if isinstance(d, DomainConfig) else DomainConfig(**d) for d in self.domains)
@@ -96,6 +97,10 @@ class DataConfig:
         if self.norm_mode not in ("all", "joint", "none"):
             raise ValueError(
                 f"DataConfig.norm_mode must be 'all', 'joint' or 'none', found {self.norm_mode!r}"
+            )
+        if self.on_bad_sample not in ("raise", "skip"):
+            raise ValueError(
+                f"DataConfig.on_bad_sample must be 'raise' or 'skip', found {self.on_bad_sample!r}"
             )
         if self.val_ratio != 0.0:
             raise ValueError(

@@ -14,13 +14,19 @@ device steps together).
 fields as numpy ``<U`` arrays (B,), ``domain_id`` (B,) int32, ...; keys documented in ``docs/data.md``).
 Different devices may hold different domains with different key sets, which is why they are not stacked.
 
-``get_state()`` is a JSON-able dict ``{"epoch", "step", "seed", "world", "entries"}``; ``set_state`` resumes
-at exactly the next batch the saved iterator would have produced.
+``get_state()`` is a JSON-able dict ``{"epoch", "step", "seed", "world", "entries", "skipped", ...}``;
+``set_state`` resumes at exactly the next batch the saved iterator would have produced.
+
+A sample that raises ``DataError`` (a corrupt chunk, NaN, a bad key; the message names dataset, file, key,
+episode and step) stops the iterator, unless ``on_bad_sample="skip"``: then it is logged, left out, its row
+is filled by cycling the batch's good samples (as FTP-1 fills a short tail), and ``skipped_samples`` counts
+it. A batch with no good sample is an error either way.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import pathlib
 import random
 from collections.abc import Iterator
@@ -37,6 +43,8 @@ from ftp1_jax.data.mixture import resolve_domains
 from ftp1_jax.data.normalize import NormStats
 from ftp1_jax.data.normalize import load_domain_stats
 from ftp1_jax.data.source import DomainSource
+
+log = logging.getLogger("ftp1_jax.data")
 
 
 def epoch_batches(
@@ -137,7 +145,10 @@ class DomainBatchIterator(Iterator[list[dict]]):
         local_devices: int = 1,
         num_threads: int = 0,
         prefetch: int = 2,
+        on_bad_sample: str = "raise",
     ):
+        if on_bad_sample not in ("raise", "skip"):
+            raise ValueError(f"on_bad_sample must be 'raise' or 'skip', found {on_bad_sample!r}")
         if batch_size < 1 or local_devices < 1 or process_count < 1 or not 0 <= process_index < process_count:
             raise ValueError(
                 f"bad iterator layout: batch_size={batch_size}, local_devices={local_devices}, "
@@ -155,6 +166,8 @@ class DomainBatchIterator(Iterator[list[dict]]):
         self.first_slot = process_index * local_devices
         self.num_threads = num_threads
         self.prefetch = prefetch
+        self.on_bad_sample = on_bad_sample
+        self.skipped_samples = 0  # samples left out under on_bad_sample="skip", over the whole run
         self.epoch = 0
         self.step = 0
         self._it: Iterator | None = None
@@ -166,13 +179,30 @@ class DomainBatchIterator(Iterator[list[dict]]):
     def steps_per_epoch(self) -> int:
         return len(epoch_batches(self.lengths, self.batch_size, self.seed, self.epoch)) // self.world
 
-    def _load(self, assignment: list[tuple[int, list[int]]]) -> list[dict]:
-        out = []
+    def _load(self, assignment: list[tuple[int, list[int]]]) -> tuple[list[dict], int]:
+        """(one collated batch per local device, samples skipped); see the module docstring."""
+        out, skipped = [], 0
         for entry, idx in assignment:
             src = self.grain_sources[entry]
-            samples = [src[i] for i in idx]
-            out.append(collate(samples, where=f"domain={self.sources[entry].domain.name}, indices={idx}"))
-        return out
+            name = self.sources[entry].domain.name
+            samples, bad = [], []
+            for i in idx:
+                try:
+                    samples.append(src[i])
+                except DataError as err:
+                    if self.on_bad_sample == "raise":
+                        raise
+                    log.warning("skipping bad sample %d of domain %s (on_bad_sample=skip): %s", i, name, err)
+                    bad.append((i, err))
+            if bad and not samples:
+                raise DataError(
+                    f"every sample of a batch is bad (domain={name}, indices={idx}); the first: {bad[0][1]}"
+                )
+            if bad:
+                samples = [samples[k % len(samples)] for k in range(len(idx))]
+                skipped += len(bad)
+            out.append(collate(samples, where=f"domain={name}, indices={idx}"))
+        return out, skipped
 
     def _start(self) -> None:
         plan = epoch_batches(self.lengths, self.batch_size, self.seed, self.epoch)
@@ -189,13 +219,14 @@ class DomainBatchIterator(Iterator[list[dict]]):
             if self._it is None:
                 self._start()
             try:
-                batch = next(self._it)
+                batch, skipped = next(self._it)
             except StopIteration:
                 self.epoch += 1
                 self.step = 0
                 self._it = None
                 continue
             self.step += 1
+            self.skipped_samples += skipped
             return batch
 
     def get_state(self) -> dict[str, Any]:
@@ -209,6 +240,7 @@ class DomainBatchIterator(Iterator[list[dict]]):
             "batch_size": self.batch_size,
             "entries": [s.domain.name for s in self.sources],
             "lengths": self.lengths,
+            "skipped": self.skipped_samples,
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -221,6 +253,7 @@ class DomainBatchIterator(Iterator[list[dict]]):
                     f"iterator state does not match this pipeline: {key} saved {state[key]!r}, now {mine!r}"
                 )
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
+        self.skipped_samples = int(state.get("skipped", 0))  # absent in states saved before it was counted
         self._it = None
 
 
@@ -272,4 +305,5 @@ def make_domain_batch_iterator(
         local_devices=local_devices,
         num_threads=data_config.num_read_threads,
         prefetch=data_config.prefetch,
+        on_bad_sample=data_config.on_bad_sample,
     )

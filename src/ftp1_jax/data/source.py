@@ -16,6 +16,7 @@ import numpy as np
 
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.data.errors import where
 from ftp1_jax.data.normalize import NormStats
 from ftp1_jax.data.normalize import image_affine
 from ftp1_jax.data.normalize import normalize
@@ -152,7 +153,18 @@ class DomainSource:
         )
 
     def __getitem__(self, i: int) -> dict:
-        raw = self.raw(int(i))
+        """The model sample of frame ``i``; a ``DataError`` gets the sample's dataset, file, episode, step."""
+        try:
+            return self._sample(int(i))
+        except DataError as err:
+            fi, e, s = self.locate(int(i))
+            raise DataError(
+                f"{err}; while building sample {int(i)} at "
+                f"{where(dataset=self.domain.name, path=self.files[fi], episode=e, step=s)}"
+            ) from err
+
+    def _sample(self, i: int) -> dict:
+        raw = self.raw(i)
         sample = {
             "state": raw.state,
             "actions": raw.actions,

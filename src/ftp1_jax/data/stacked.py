@@ -159,6 +159,11 @@ class StackedBatchIterator:
     def __next__(self) -> dict[str, np.ndarray]:
         return stack_device_batches(next(self.inner), self.tactile, self.cams)
 
+    @property
+    def skipped_samples(self) -> int:
+        """Samples the inner iterator left out under ``on_bad_sample="skip"`` (logged by the trainer)."""
+        return self.inner.skipped_samples
+
     def get_state(self) -> dict[str, Any]:
         return self.inner.get_state()
 

@@ -109,7 +109,8 @@ class _ZarrArray:
         except FileNotFoundError as err:
             raise DataError(
                 f"missing chunk file (zarr would fill it with {self.fill_value!r}; refusing to invent data): "
-                f"{where(path=self.chunk_file(index))}, frames {index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}"
+                f"{where(path=self.chunk_file(index))}, frames {index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}, "
+                f"key={self.path.name}"
             ) from err
         try:
             arr = self._decode_blosc_into(raw) if self._decode_into else None
@@ -119,7 +120,8 @@ class _ZarrArray:
             codec = (self.compressor_config or {}).get("id", "none")
             raise DataError(
                 f"undecodable chunk ({codec}): {where(path=self.chunk_file(index))}, frames "
-                f"{index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}: {type(err).__name__}: {err}"
+                f"{index * self.chunks[0]}..{(index + 1) * self.chunks[0] - 1}, key={self.path.name}: "
+                f"{type(err).__name__}: {err}"
             ) from err
         self._cache[index] = arr
         if len(self._cache) > self._cache_size:

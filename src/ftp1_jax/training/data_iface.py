@@ -7,7 +7,8 @@ Each `next(it)` returns this process's share of one global step: a dict of numpy
 bool[rows] for every sensor with an encoder, plus whatever the model's `compute_loss` reads.
 `get_state()` returns a JSON-able dict describing the position after the batches served so far; `set_state`
 restores it. Optional: `domain_names` (sequence indexed by domain id) and `norm_stats()` (JSON-able dict,
-saved with every checkpoint and export).
+saved with every checkpoint and export), and `skipped_samples` (int: samples left out as bad so far; logged
+as `skipped_samples` in metrics.jsonl).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from typing import Any
 from typing import Protocol
 
 import numpy as np
+
+from ftp1_jax.data.errors import DataError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,3 +121,39 @@ def stack_device_batches(
             raise ValueError(f"{key!r} has different row shapes across devices: {sorted(shapes)}")
         result[key] = np.concatenate([out[key] for out in filled])
     return result
+
+
+def check_finite(
+    batch: Mapping[str, np.ndarray], layout: BatchLayout, step: int, names: Sequence[str] | None = None
+) -> None:
+    """Raise `DataError` if a float array of a host batch holds NaN or inf, naming the key, the step, the
+    local devices and their domains, and the rows' `data_index` when the batch carries one."""
+    for key, value in batch.items():
+        arr = np.asarray(value)
+        if arr.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1) if arr.ndim else ~np.isfinite(arr)
+        if not bad.any():
+            continue
+        rows = np.flatnonzero(bad)
+        devices = sorted({int(r) // layout.local_batch_size for r in rows})
+        dom = np.asarray(batch["domain_id"])[rows] if "domain_id" in batch else None
+        domains = (
+            sorted(
+                {
+                    (str(names[d]) if names is not None and 0 <= d < len(names) else f"domain_{d}")
+                    for d in dom.tolist()
+                }
+            )
+            if dom is not None
+            else []
+        )
+        index = (
+            f", data_index {np.asarray(batch['data_index'])[rows].tolist()[:8]}"
+            if "data_index" in batch
+            else ""
+        )
+        raise DataError(
+            f"step {step}: batch[{key!r}] has non-finite values in rows {rows.tolist()[:8]} (local devices "
+            f"{devices}, domain(s) {domains}{index})"
+        )

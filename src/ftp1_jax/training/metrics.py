@@ -93,8 +93,9 @@ class MetricsLogger:
             self.domain_losses[domain_name(int(d), names)].append(float(value))
         self.samples += samples
 
-    def flush(self, step: int) -> dict[str, Any] | None:
-        """Write the interval's means at `step` (the number of steps done); returns the record."""
+    def flush(self, step: int, extra: dict[str, float] | None = None) -> dict[str, Any] | None:
+        """Write the interval's means at `step` (the number of steps done), plus `extra` scalars as they are
+        (e.g. `skipped_samples`); returns the record."""
         if not self.losses:
             return None
         seconds = max(time.perf_counter() - self.t0, 1e-9)
@@ -105,6 +106,7 @@ class MetricsLogger:
             "grad_norm": float(np.mean(self.grad_norms)),
             "lr": self.lrs[-1],
             "samples_per_sec": self.samples / seconds,
+            **(extra or {}),
         }
         self.jsonl.write(json.dumps(record) + "\n")
         self.jsonl.flush()
@@ -115,6 +117,7 @@ class MetricsLogger:
             "train/samples_per_sec": record["samples_per_sec"],
         }
         scalars.update({f"train/domain_loss/{k}": v for k, v in record["domain_loss"].items()})
+        scalars.update({f"train/{k}": float(v) for k, v in (extra or {}).items()})
         if self.tb is not None:
             self.tb.scalars(step, scalars)
         if self.wandb is not None:

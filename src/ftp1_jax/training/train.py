@@ -13,6 +13,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
+from ftp1_jax.data.errors import DataError
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
@@ -204,16 +205,17 @@ def main(
     pending: tuple[int, dict[str, Any]] | None = None
     records: list[dict[str, Any]] = []
 
+    def last_good() -> str:
+        ckpt.wait()  # a save in flight holds state from before the bad step: let it commit
+        last = ckpt.latest_step()
+        return f"Last good checkpoint: {'none' if last is None else f'step {last}'} in {ckpt.directory}"
+
     def settle(done: int, metrics: dict[str, Any]) -> None:
         host = jax.tree.map(np.asarray, metrics)
         try:
             _metrics.check_finite(done - 1, host["device_loss"], host["device_domain"], names)
         except _metrics.NonFiniteLossError as err:
-            ckpt.wait()
-            last = ckpt.latest_step()
-            raise _metrics.NonFiniteLossError(
-                f"{err}; stopped. Last good checkpoint: {'none' if last is None else f'step {last}'} in {ckpt.directory}"
-            ) from None
+            raise _metrics.NonFiniteLossError(f"{err}; stopped. {last_good()}") from None
         logger.add(
             host["loss"],
             host["grad_norm"],
@@ -226,8 +228,20 @@ def main(
 
     try:
         for step in range(start, total):
-            host_batch = next(data_it)
-            _data.check_batch(host_batch, layout, step)
+            ckpt.check()  # a failed asynchronous save stops the run here, not at the next save
+            try:
+                host_batch = next(data_it)
+                _data.check_batch(host_batch, layout, step)
+                _data.check_finite(host_batch, layout, step, names)
+            except DataError as err:
+                hint = (
+                    ' (data.on_bad_sample="skip" leaves bad samples out instead)'
+                    if getattr(config.data, "on_bad_sample", None) == "raise"
+                    else ""
+                )
+                raise DataError(
+                    f"bad data at train step {step}: {err}. Stopped before training on it{hint}. {last_good()}"
+                ) from err
             data_state = data_it.get_state()
             numeric, host_only = _device_arrays(host_batch)
             if step == start and host_only:
@@ -247,7 +261,10 @@ def main(
                 settle(*pending)
                 pending = None
                 if done % config.logging.log_interval == 0 or done == total:
-                    record = logger.flush(done)
+                    skipped = getattr(data_it, "skipped_samples", None)
+                    record = logger.flush(
+                        done, None if skipped is None else {"skipped_samples": int(skipped)}
+                    )
                     if record is not None:
                         records.append(record)
             if save:
