@@ -151,12 +151,14 @@ class ToyIterator:
         num_devices: int | None = None,
         cfg: ToyModelConfig | None = None,
         nan_at: int | None = None,
+        bad_value: float = np.nan,
     ):
         self.local_batch, self.num_local, self.seed = local_batch, num_local, seed
         self.process_index = process_index
         self.num_devices = num_devices or num_local
         self.cfg = cfg or ToyModelConfig(action_dim=120, action_horizon=4)
         self.nan_at = nan_at
+        self.bad_value = bad_value
         self.served = 0
 
     def __iter__(self) -> ToyIterator:
@@ -172,7 +174,7 @@ class ToyIterator:
             rows.append(make_device_batch(rng, domain, self.local_batch, self.cfg))
         batch = stack(rows)
         if self.nan_at is not None and n == self.nan_at:
-            batch["state"][: self.local_batch] = np.nan
+            batch["state"][: self.local_batch] = self.bad_value
         self.served += 1
         return batch
 

@@ -113,3 +113,49 @@ def test_params_export_loads_on_host_and_sharded(built, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]
     with pytest.raises(FileNotFoundError, match="not a params export"):
         _checkpoints.load_exported_params(tmp_path)
+
+
+def test_failed_export_keeps_the_previous_one_and_leftovers_are_removed(built, tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from ftp1_jax.shared import files as _files
+
+    _, _, state = built
+    assets = {"config": {"name": "toy"}, "norm_stats": {}}
+    path = _checkpoints.export_params(tmp_path / "export", state.params, assets, step=7)
+    (tmp_path / "export.tmp-step3").mkdir()  # what exports killed mid-way leave
+    (tmp_path / "export.old-12-34").mkdir()
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(_files.os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        _checkpoints.export_params(tmp_path / "export", _bumped(state, 1).params, assets, step=8)
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["export"]  # leftovers and the failed temp dir gone
+    host, got = _checkpoints.load_exported_params(path)
+    assert got == assets and json.loads((path / "export.json").read_text())["step"] == 7
+    _same(host, state.params)
+
+
+def test_uncommitted_and_half_deleted_steps_are_never_picked_up(built, tmp_path):
+    _, _, state = built
+    ck = _checkpoints.Checkpointer(tmp_path / "ck", CheckpointConfig(max_to_keep=5))
+    for step in (2, 4):
+        ck.save(_bumped(state, step), {"served": step}, {})
+    ck.close()
+    root = tmp_path / "ck"
+    (root / "4" / _checkpoints.COMMIT_FILE).unlink()  # as if step 4 never committed
+    (root / "2").rename(root / f"2{_checkpoints.DELETING_MARKER}99-1")  # a retention killed mid-delete
+    ck2 = _checkpoints.Checkpointer(root, CheckpointConfig(max_to_keep=5))
+    assert ck2.all_steps() == [] and ck2.latest_step() is None
+    assert sorted(p.name for p in root.iterdir()) == ["4"]  # the half-deleted one is removed
+    with pytest.raises(FileNotFoundError, match="not a committed checkpoint"):
+        ck2.restore(state, 4)
+    ck2.save(_bumped(state, 4), {"served": 4}, {})  # the incomplete directory is replaced
+    ck2.close()
+    restored, data_state, _ = _checkpoints.Checkpointer(root, CheckpointConfig()).restore(state)
+    _same(restored, _bumped(state, 4))
+    assert data_state == {"served": 4}

@@ -14,8 +14,10 @@ from ftp1_train_toy import ToyDataConfig
 from ftp1_train_toy import ToyIterator
 from ftp1_train_toy import ToyModelConfig
 
+from ftp1_jax.data.errors import DataError
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
+from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import metrics as _metrics
 from ftp1_jax.training import train as _train
 from ftp1_jax.training.config import REPO_ROOT
@@ -34,9 +36,16 @@ def _cfg(run_dir, **overrides):
     return _config.get_config("ftp1_toy", {**base, **overrides}, section_types=SECTIONS)
 
 
-def _small_data(model_cfg, crash_at=None, nan_at=None):
+def _small_data(model_cfg, crash_at=None, nan_at=None, bad_value=np.nan):
     def factory(layout):
-        it = ToyIterator(layout.local_batch_size, layout.num_local_devices, 0, cfg=model_cfg, nan_at=nan_at)
+        it = ToyIterator(
+            layout.local_batch_size,
+            layout.num_local_devices,
+            0,
+            cfg=model_cfg,
+            nan_at=nan_at,
+            bad_value=bad_value,
+        )
         if crash_at is None:
             return it
         real_next = it.__next__
@@ -154,6 +163,31 @@ def test_tensorboard_events_parse_back(toy_run):
     assert scalars[40]["train/lr"] == pytest.approx(last["lr"], rel=1e-6)
 
 
+def test_skipped_samples_are_logged_with_the_metrics(tmp_path):
+    model = ToyModelConfig(action_dim=7, action_horizon=3, width=16)
+
+    class Skipping(ToyIterator):  # as the data pipeline under data.on_bad_sample="skip"
+        skipped_samples = 0
+
+        def __next__(self):
+            self.skipped_samples += self.served % 2
+            return super().__next__()
+
+    cfg = _cfg(
+        tmp_path / "skip",
+        **SMALL,
+        num_train_steps="4",
+        **{"logging.log_interval": "2", "checkpoint.save_interval": "4"},
+    )
+    out = _train.main(
+        cfg,
+        data_factory=lambda layout: Skipping(layout.local_batch_size, layout.num_local_devices, 0, cfg=model),
+    )
+    assert [(r["step"], r["skipped_samples"]) for r in out["records"]] == [(2, 1), (4, 2)]
+    lines = [json.loads(x) for x in (tmp_path / "skip" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["skipped_samples"] for x in lines] == [1, 2]
+
+
 def test_resume_two_plus_two_equals_four_bit_for_bit(tmp_path):
     model = ToyModelConfig(action_dim=7, action_horizon=3, width=16)
     common = {
@@ -195,13 +229,33 @@ def _like_state(cfg):
     return _init.create_state(cfg.model.create, cfg, _sharding.make_mesh(cfg.sharding))[1]
 
 
-def test_non_finite_loss_stops_naming_step_and_domain(tmp_path):
+def test_nan_in_a_batch_stops_before_training_on_it(tmp_path):
     model = ToyModelConfig(action_dim=7, action_horizon=3, width=16)
     cfg = _cfg(tmp_path / "nan", **SMALL, num_train_steps="6", **{"checkpoint.save_interval": "2"})
     with pytest.raises(
-        _metrics.NonFiniteLossError, match=r"step 3 on domain\(s\) gripper_gel .*Last good checkpoint: step 2"
+        DataError,
+        match=r"bad data at train step 3: step 3: batch\['state'\] has non-finite values in rows \[0\] "
+        r"\(local devices \[0\], domain\(s\) \['gripper_gel'\]\)\. Stopped before training on it\. "
+        r"Last good checkpoint: step 2",
     ):
         _train.main(cfg, data_factory=_small_data(model, nan_at=3))
+    ck = _checkpoints.Checkpointer(tmp_path / "nan" / "checkpoints", cfg.checkpoint)
+    assert ck.all_steps() == [2]
+    ck.close()
+
+
+def test_non_finite_loss_stops_naming_step_and_domain(tmp_path):
+    model = ToyModelConfig(action_dim=7, action_horizon=3, width=16)
+    cfg = _cfg(tmp_path / "nan", **SMALL, num_train_steps="6", **{"checkpoint.save_interval": "2"})
+
+    def loss_fn(m, rng, batch):  # finite data, but the loss of step 3's first device is NaN
+        flag = jax.numpy.any(batch["state"] > 1e3)
+        return _domain_step.default_loss(m, rng, batch) + jax.numpy.where(flag, jax.numpy.nan, 0.0)
+
+    with pytest.raises(
+        _metrics.NonFiniteLossError, match=r"step 3 on domain\(s\) gripper_gel .*Last good checkpoint: step 2"
+    ):
+        _train.main(cfg, data_factory=_small_data(model, nan_at=3, bad_value=1e4), loss_fn=loss_fn)
     ck = _checkpoints.Checkpointer(tmp_path / "nan" / "checkpoints", cfg.checkpoint)
     assert ck.all_steps() == [2]
     state, data_state, _ = ck.restore(_like_state(cfg))

@@ -35,6 +35,7 @@ from ftp1_jax.data.normalize import stats_file_names
 from ftp1_jax.data.sample import RawSample
 from ftp1_jax.data.sensors import make_tokenizer_key
 from ftp1_jax.data.source import DomainSource
+from ftp1_jax.shared.files import atomic_write_text
 
 STD_FLOOR = 1e-8
 
@@ -236,7 +237,8 @@ def compute_norm_stats(
 ) -> dict[str, pathlib.Path]:
     """Write ``<out_dir>/<norm_domain>/independent_norm_stats_all_t0_<type>.json`` per norm domain, the
     (empty, mode ``all``) ``share_norm_stats_all_t0_<type>.json`` and ``tactile_input_config.json``. ``sample_ratio`` < 1 uses every
-    ``round(1/sample_ratio)``-th frame. Returns {norm_domain: file}."""
+    ``round(1/sample_ratio)``-th frame. Every file is written atomically (temporary name, then rename), the
+    share file last. Returns {norm_domain: file}."""
     from ftp1_jax.data.mixture import resolve_domains
 
     if data_config.norm_mode != "all":
@@ -260,8 +262,9 @@ def compute_norm_stats(
         path = out_dir / norm_domain / ind_name
         acc.finalize().save(path)
         written[norm_domain] = path
-    NormStats.empty(data_config.norm_type, data_config.norm_time_dim).save(out_dir / share_name)
-    (out_dir / "tactile_input_config.json").write_text(
-        json.dumps(tactile_input_config(data_config), indent=4)
+    atomic_write_text(
+        out_dir / "tactile_input_config.json", json.dumps(tactile_input_config(data_config), indent=4)
     )
+    # Written last: the loader takes an existing share file to mean the whole set is there.
+    NormStats.empty(data_config.norm_type, data_config.norm_time_dim).save(out_dir / share_name)
     return written

@@ -31,6 +31,7 @@ import numpy as np
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.sensors import make_tokenizer_key
+from ftp1_jax.shared.files import atomic_write_text
 
 EPS = 1e-8
 IMAGE_PREPROCESS = "div255_mul2_minus1"
@@ -92,10 +93,8 @@ class NormStats:
         return cls.from_json(payload, source=str(path))
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write in FTP-1's layout (indent 4, numeric lists inline)."""
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(_dump_inline_lists(self.to_json()))
+        """Write in FTP-1's layout (indent 4, numeric lists inline), atomically (temporary file + rename)."""
+        atomic_write_text(path, _dump_inline_lists(self.to_json()))
 
     @classmethod
     def empty(cls, norm_type: str = "zscore", norm_time_dim: bool = False) -> NormStats:

@@ -40,6 +40,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from ftp1_jax.shared.files import atomic_write_text
 from ftp1_jax.training import state as _state
 from ftp1_jax.training.config import CheckpointConfig
 
@@ -204,7 +205,11 @@ class Checkpointer:
             self.check()
 
     def _committed(self, step: int, path: pathlib.Path, nbytes: int) -> None:
-        multihost_utils.sync_global_devices("ftp1_checkpoint_committed")
+        """Process 0 (which renames the temporary directory) checks the commit, then applies retention. No
+        barrier here: `check` runs whenever this process sees its save done, which processes may see at
+        different steps."""
+        if not self._primary:
+            return
         if not (path / COMMIT_FILE).is_file():
             raise self._save_error(
                 step,
@@ -212,11 +217,9 @@ class Checkpointer:
                 nbytes,
                 FileNotFoundError(f"orbax reported success but {path / COMMIT_FILE} is missing"),
             )
-        if self._primary:
-            for old in self._steps_to_delete():
-                log.info("deleting checkpoint step %d (retention)", old)
-                _rmtree_atomically(self.directory / str(old))
-        multihost_utils.sync_global_devices("ftp1_checkpoint_retention")
+        for old in self._steps_to_delete():
+            log.info("deleting checkpoint step %d (retention)", old)
+            _rmtree_atomically(self.directory / str(old))
 
     def _steps_to_delete(self) -> list[int]:
         steps = self.all_steps()
@@ -297,8 +300,11 @@ class Checkpointer:
 def export_params(
     directory: str | os.PathLike, params: dict[str, Any], assets: dict[str, Any], step: int
 ) -> pathlib.Path:
-    """Write a params-only export atomically (into a temp dir, then renamed over `directory` by process 0).
+    """Write a params-only export atomically: everything goes into `<directory>.tmp-step<step>`, which process
+    0 then renames over `directory` (the previous export is renamed aside first and deleted after).
 
+    A failed export (e.g. a full disk) removes its temporary directory and leaves the previous export as it
+    was; leftovers of a killed export (`<name>.tmp-*`, `<name>.old-*`) are removed by the next one.
     `params`: the full nested parameter dict (EMA values where EMA is on). `assets`: {"config": ...,
     "norm_stats": ...}. Returns the export path."""
     final = pathlib.Path(directory).absolute()
@@ -306,25 +312,36 @@ def export_params(
         f"{final.name}.tmp-step{step}"
     )  # the same on every process (orbax saves collectively)
     primary = jax.process_index() == 0
-    if primary and tmp.exists():
-        shutil.rmtree(tmp)  # left over by a crashed export
+    if primary and final.parent.is_dir():
+        for stale in final.parent.iterdir():
+            if stale.name.startswith((f"{final.name}.tmp-", f"{final.name}.old-")):
+                log.info("removing leftover export %s", stale)
+                shutil.rmtree(stale)
     multihost_utils.sync_global_devices("ftp1_export_start")
-    ckptr = ocp.StandardCheckpointer()
-    ckptr.save(tmp / "params", params)
-    ckptr.wait_until_finished()
-    multihost_utils.sync_global_devices("ftp1_export_saved")
-    if primary:
-        (tmp / "assets").mkdir(parents=True)
-        for name, value in assets.items():
-            (tmp / "assets" / f"{name}.json").write_text(json.dumps(value, indent=1, sort_keys=True))
-        (tmp / "export.json").write_text(json.dumps({"step": step, "format": "ftp1_jax params export v1"}))
-        old = None
-        if final.exists():
-            old = final.with_name(f"{final.name}.old-{os.getpid()}-{time.time_ns()}")
-            final.rename(old)
-        tmp.rename(final)
-        if old is not None:
-            shutil.rmtree(old)
+    try:
+        ckptr = ocp.StandardCheckpointer()
+        ckptr.save(tmp / "params", params)
+        ckptr.wait_until_finished()
+        multihost_utils.sync_global_devices("ftp1_export_saved")
+        if primary:
+            for name, value in assets.items():
+                atomic_write_text(
+                    tmp / "assets" / f"{name}.json", json.dumps(value, indent=1, sort_keys=True)
+                )
+            atomic_write_text(
+                tmp / "export.json", json.dumps({"step": step, "format": "ftp1_jax params export v1"})
+            )
+            old = None
+            if final.exists():
+                old = final.with_name(f"{final.name}.old-{os.getpid()}-{time.time_ns()}")
+                final.rename(old)
+            tmp.rename(final)
+            if old is not None:
+                shutil.rmtree(old)
+    except BaseException:
+        if primary and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
     multihost_utils.sync_global_devices("ftp1_export_done")
     return final
 
