@@ -208,8 +208,11 @@ def _data_settings(data: Mapping[str, Any], cfg: ModelConfig) -> dict[str, Any]:
 
 
 def _latest_step(ckpt_dir: pathlib.Path) -> pathlib.Path | None:
-    steps = [p for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit()] if ckpt_dir.is_dir() else []
-    return max(steps, key=lambda p: int(p.name)) if steps else None
+    """The newest committed training step (an uncommitted or half-written step directory is skipped)."""
+    from ftp1_jax.training.checkpoints import committed_steps  # the trainer's own notion of "complete"
+
+    steps = committed_steps(ckpt_dir)
+    return ckpt_dir / str(steps[-1]) if steps else None
 
 
 def resolve_checkpoint(checkpoint_dir: str | os.PathLike) -> CheckpointAssets:

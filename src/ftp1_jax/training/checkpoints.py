@@ -83,6 +83,17 @@ def state_nbytes(state: _state.TrainState, *json_items: Any) -> int:
     return arrays + sum(len(json.dumps(item)) for item in json_items)
 
 
+def committed_steps(directory: str | os.PathLike) -> list[int]:
+    """The steps under a checkpoint directory that committed (`<step>` dirs holding orbax's commit file),
+    ascending; temporary, half-deleted or uncommitted directories are never among them."""
+    directory = pathlib.Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(
+        int(p.name) for p in directory.iterdir() if p.name.isdigit() and (p / COMMIT_FILE).is_file()
+    )
+
+
 def _rmtree_atomically(path: pathlib.Path) -> None:
     """Rename `path` out of the step namespace, then delete it (a kill mid-way leaves no half step)."""
     doomed = path.with_name(f"{path.name}{DELETING_MARKER}{os.getpid()}-{time.time_ns()}")
@@ -141,13 +152,8 @@ class Checkpointer:
                 )
 
     def all_steps(self) -> list[int]:
-        """The committed steps (directories `<step>` that hold orbax's commit file), ascending."""
-        if not self.directory.is_dir():
-            return []
-        steps = [
-            int(p.name) for p in self.directory.iterdir() if p.name.isdigit() and (p / COMMIT_FILE).is_file()
-        ]
-        return sorted(steps)
+        """The committed steps, ascending (`committed_steps`)."""
+        return committed_steps(self.directory)
 
     def latest_step(self) -> int | None:
         """The newest committed step, or None."""
