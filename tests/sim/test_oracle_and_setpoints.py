@@ -109,7 +109,8 @@ def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_e
     assert [x.length for x in replay] == [x.length for x in expert]
 
 
-def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
+def _toy_cfg():
+    """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five)."""
     sensors = tuple(
         TactileSensorConfig(n, tactile.SENSOR_TYPES[n], tuple(s))
         for n, s in (
@@ -120,13 +121,17 @@ def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
             ("SimWristFT", (6,)),
         )
     )
-    cfg = get_model_config("ftp1_debug").replace(
+    return get_model_config("ftp1_debug").replace(
         tactile_sensors=sensors,
         image_keys=("camera_main_rgb_0", "right_wrist_camera_rgb_0"),
         image_size=32,
         action_horizon=H,
         max_token_len=48,
     )
+
+
+def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
+    cfg = _toy_cfg()
     return Policy(
         create_model(cfg, seed=0),
         stats,
@@ -164,3 +169,46 @@ def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path
     with pytest.raises(ValueError, match="no recorded episode starts at this state"):
         api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=1, seed=500, batch_size=B, sim=sim, image_size=32,
                      tactile_size=16)  # fmt: skip
+
+
+def test_training_writes_the_learning_curve(demos, tmp_path):
+    """``eval.every`` evaluates the run's own export in the simulator and logs success rates."""
+    import json
+
+    from ftp1_jax.training import train
+    from ftp1_jax.training.config import get_config
+
+    policy_cfg = _toy_cfg()
+    cfg = get_config(
+        "ftp1_toy_sim",
+        {
+            "checkpoint_dir": str(tmp_path / "run"),
+            "num_train_steps": "2",
+            "batch_size": "4",
+            "eval.every": "1",
+            "eval.episodes": "2",
+            "eval.image_size": "32",
+            "eval.tactile_size": "16",
+            "eval.sensor": ",".join(tactile.SENSOR_NAMES),
+            "logging.progress_bar": "false",
+        },
+    )
+    domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
+    data_cfg = dataclasses.replace(
+        cfg.data, domains=(domain,), norm_stats_dir=str(tmp_path / "stats"), image_size=(32, 32),
+        tactile_image_size=(224, 224),
+    )  # fmt: skip
+    compute_norm_stats(data_cfg, tmp_path / "stats")
+    cfg = dataclasses.replace(cfg, data=data_cfg, model=policy_cfg)
+    result = train.main(cfg)
+    assert [e["step"] for e in result["evals"]] == [1, 2]
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    evals = [x for x in lines if "eval" in x]
+    assert evals == [json.loads(json.dumps(e)) for e in result["evals"]]
+    for e in evals:
+        r = e["eval"][TASK]
+        assert r["episodes"] == 2 and r["success_rate"] == r["successes"] / 2
+        assert sum(r["failure_reasons"].values()) == 2 - r["successes"]
+    events = list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and b"eval/lift_can/success_rate" in events[0].read_bytes()
+    assert not (tmp_path / "run" / "eval" / "1").exists()  # exports are removed unless eval.keep_exports
