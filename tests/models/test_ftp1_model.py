@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sampler_reference import sampler_variants
 
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
@@ -198,3 +199,56 @@ def test_bfloat16_config_computes_the_tactile_path_in_bfloat16(ftp1):
     np.testing.assert_array_equal(np.asarray(valid16), np.asarray(model32.embed_tactile(obs).valid))
     err = np.abs(np.asarray(tok16, np.float32) - np.asarray(tok32))
     assert err.max() <= 0.05 * max(1.0, float(np.abs(np.asarray(tok32)).max()))
+
+
+def test_sampler_precomputes_proprio_and_time_conditioning(ftp1):
+    """FTP-1 (proprioception in the adaRMS condition): the precomputed sampler equals the per-step one of before."""
+    model, cfg = ftp1
+    obs = make_obs(cfg, seed=3)
+    noise = jax.random.normal(jax.random.key(1), (2, cfg.action_horizon, cfg.action_dim))
+    ref, pre, per_step, unrolled, _ = sampler_variants(model, obs, noise, 10)
+    scale = float(np.abs(ref).max())
+    assert scale > 0.1
+    np.testing.assert_allclose(per_step, ref, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(pre, ref, rtol=0, atol=2e-6 * scale)
+    np.testing.assert_allclose(unrolled, pre, rtol=0, atol=1e-6 * scale)
+
+
+def _dot_dtypes(jaxpr, out):
+    """Operand dtypes of every dot_general of a jaxpr and its sub-jaxprs (scan bodies, remat, pjit)."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            out.append((str(eqn.invars[0].aval.dtype), tuple(eqn.invars[0].aval.shape)))
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, tuple | list) else (value,):
+                if hasattr(sub, "eqns"):
+                    _dot_dtypes(sub, out)
+                elif hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+                    _dot_dtypes(sub.jaxpr, out)
+    return out
+
+
+def test_bfloat16_action_step_has_one_float32_matmul(ftp1):
+    """With bf16 weights and dtype, a precomputed sampler step multiplies in bf16 everywhere but openpi's action
+    input projection (noisy actions stay float32); the per-step conditioning of before added six float32 matmuls."""
+    from ftp1_jax.models.loading import model_from_params
+    from ftp1_jax.models.loading import random_params
+
+    _, cfg = ftp1
+    cfg16 = cfg.replace(dtype="bfloat16")
+    model = model_from_params(cfg16, random_params(cfg16), dtype=jnp.bfloat16)
+    obs = make_obs(cfg16)
+    x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
+    cache, cached = jax.eval_shape(model.fill_cache, obs)
+    mod = jax.eval_shape(lambda o: model.step_modulations(o, np.ones(10, np.float32)).index(0), obs)
+    new = jax.make_jaxpr(lambda c, cd, m: model.velocity_cached(obs, c, cd, x, None, modulation=m))(
+        cache, cached, mod
+    )
+    old = jax.make_jaxpr(lambda c, cd: model.velocity_cached(obs, c, cd, x, jnp.full((2,), 0.5)))(
+        cache, cached
+    )
+    new_f32 = [d for d in _dot_dtypes(new.jaxpr, []) if d[0] == "float32"]
+    old_f32 = [d for d in _dot_dtypes(old.jaxpr, []) if d[0] == "float32"]
+    assert new_f32 == [("float32", (2, cfg.action_horizon, cfg.action_dim))], new_f32
+    assert len(old_f32) == 7, old_f32
+    assert any(d[0] == "bfloat16" for d in _dot_dtypes(new.jaxpr, []))

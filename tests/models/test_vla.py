@@ -8,11 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sampler_reference import sampler_variants
 
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
 from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.vla import euler_times
 from ftp1_jax.models.vla import masked_mse
 
 
@@ -68,6 +70,50 @@ def test_sampler_equals_uncached_euler_loop(model_and_cfg):
         x = x + (-0.25) * full(obs, x, jnp.full((2,), t, jnp.float32))
         t -= 0.25
     np.testing.assert_allclose(sampled, x, atol=5e-5)
+
+
+def test_precomputed_conditioning_and_unroll_keep_the_numbers(model_and_cfg):
+    """Every step's adaRMS conditioning computed before the loop (the default) equals the per-step sampler of
+    before to float32 rounding; the per-step option and any unroll factor give the same numbers."""
+    model, cfg = model_and_cfg
+    obs = _obs(cfg)
+    noise = jax.random.normal(jax.random.key(5), (2, cfg.action_horizon, cfg.action_dim))
+    ref, pre, per_step, unrolled, unroll2 = sampler_variants(model, obs, noise, 10)
+    scale = float(np.abs(ref).max())
+    assert scale > 0.1
+    np.testing.assert_allclose(per_step, ref, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(pre, ref, rtol=0, atol=2e-6 * scale)
+    np.testing.assert_allclose(unrolled, pre, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(unroll2, pre, rtol=0, atol=1e-6 * scale)
+    if (
+        cfg.uses_adarms
+    ):  # the precomputed path really skips the in-loop conditioning: its modulations are used
+        times = euler_times(10)
+        mods = jax.jit(lambda o: model.step_modulations(o, times))(obs)
+        assert mods.layers.shape == (cfg.action_expert.depth, 10, 2, 2, 3 * cfg.action_expert.width)
+        assert mods.final.shape == (10, 2, 3 * cfg.action_expert.width)
+        cond = jax.jit(lambda o: model.time_condition(o, jnp.full((2,), times[3])))(obs)
+        norm = model.llm.final_norms["action"]
+        np.testing.assert_allclose(
+            mods.index(3).final, norm.modulate(cond, jnp.float32), rtol=1e-6, atol=1e-6
+        )
+        with pytest.raises(ValueError, match="timestep"):
+            model.velocity_cached(obs, None, None, noise, None)
+
+
+def test_euler_times_accumulate_like_the_loop():
+    times = euler_times(10)
+    assert times.dtype == np.float32 and times.shape == (10,)
+    t, expected = np.float32(1.0), []
+    for _ in range(10):
+        expected.append(t)
+        t = np.float32(t + np.float32(-0.1))
+    np.testing.assert_array_equal(times, np.asarray(expected, np.float32))
+    np.testing.assert_allclose(times, np.linspace(1.0, 0.1, 10), atol=1e-6)
+    assert euler_times(1).tolist() == [1.0]
+    for bad in (0, -3, 2.0, True):
+        with pytest.raises(ValueError, match="num_steps"):
+            euler_times(bad)
 
 
 def test_prefix_output_ignores_suffix_and_padding(model_and_cfg):

@@ -74,7 +74,9 @@ def _layer_norm(x: jax.Array) -> jax.Array:
 
 
 def proprio_condition(model: nnx.Module, obs, time_cond: jax.Array) -> jax.Array:
-    """[LN(mean over time of state_encoder(state)) | LN(time_cond)]: state [B, S] or [B, T, S] -> [B, 2·W_a]."""
+    """[LN(mean over time of state_encoder(state)) | LN(time_cond)]: state [B, S] or [B, T, S], time_cond
+    [..., B, W_a] (leading axes, e.g. sampler steps, share the state half) -> [..., B, 2·W_a]."""
     state = obs.state if obs.state.ndim == 3 else obs.state[:, None, :]
-    state_emb = jnp.mean(model.state_encoder(state.astype(jnp.float32)), axis=1)
-    return jnp.concatenate([_layer_norm(state_emb), _layer_norm(time_cond.astype(jnp.float32))], axis=-1)
+    state_emb = _layer_norm(jnp.mean(model.state_encoder(state.astype(jnp.float32)), axis=1))
+    state_emb = jnp.broadcast_to(state_emb, time_cond.shape[:-1] + state_emb.shape[-1:])
+    return jnp.concatenate([state_emb, _layer_norm(time_cond.astype(jnp.float32))], axis=-1)

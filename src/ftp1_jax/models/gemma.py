@@ -111,21 +111,32 @@ class RMSNorm(nnx.Module):
         else:
             self.scale = nnx.Param(jnp.zeros((width,), jnp.float32))
 
-    def __call__(self, x: jax.Array, cond: jax.Array | None) -> tuple[jax.Array, jax.Array | None]:
-        """x: [B, T, D]; cond: [B, C] or None. Returns (normed [B, T, D] in x.dtype, gate [B, 1, D] or None)."""
+    def modulate(self, cond: jax.Array, dtype) -> jax.Array:
+        """The adaptive norm's (scale | shift | gate) in ``dtype``: cond [..., C] -> [..., 3·D]."""
+        kernel = self.modulation.kernel[...].astype(dtype)
+        bias = self.modulation.bias[...].astype(dtype)
+        return cond.astype(dtype) @ kernel + bias
+
+    def __call__(
+        self, x: jax.Array, cond: jax.Array | None, *, modulation: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array | None]:
+        """x: [B, T, D]; cond: [B, C] or None. Returns (normed [B, T, D] in x.dtype, gate [B, 1, D] or None).
+
+        ``modulation`` [B, 3·D]: this norm's ``modulate(cond, x.dtype)`` computed beforehand (then ``cond`` is unused).
+        """
         dtype = x.dtype
         var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
         normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
         if not self.adaptive:
             return (normed * (1 + self.scale[...])).astype(dtype), None
-        if cond is None:
-            raise ValueError(
-                "adaptive RMSNorm needs a condition vector (adarms_cond) for this expert; got None"
-            )
-        kernel = self.modulation.kernel[...].astype(dtype)
-        bias = self.modulation.bias[...].astype(dtype)
-        modulation = (cond.astype(dtype) @ kernel + bias)[:, None, :]
-        scale, shift, gate = jnp.split(modulation, 3, axis=-1)
+        if modulation is None:
+            if cond is None:
+                raise ValueError(
+                    "adaptive RMSNorm needs a condition vector (adarms_cond) or a precomputed modulation for this "
+                    "expert; got neither"
+                )
+            modulation = self.modulate(cond, dtype)
+        scale, shift, gate = jnp.split(modulation.astype(dtype)[:, None, :], 3, axis=-1)
         return (normed * (1 + scale) + shift).astype(dtype), gate
 
 
@@ -231,18 +242,22 @@ class Block(nnx.Module):
         mask: jax.Array,
         conds: Sequence[jax.Array | None],
         kv_cache: tuple[jax.Array, jax.Array] | None,
+        modulations: Sequence[jax.Array | None] | None = None,
     ) -> tuple[list[jax.Array | None], tuple[jax.Array, jax.Array]]:
-        """xs: per expert [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S]; kv_cache ([B, S_c, K, H] x2).
+        """xs: per expert [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S]; kv_cache ([B, S_c, K, H] x2);
+        modulations: per expert None or this layer's precomputed adaRMS modulations [B, 2, 3·D_i] (pre-attention,
+        pre-MLP; see ``AdaModulation``), used instead of that expert's condition.
 
         Returns the new per-expert streams and this layer's (k, v) over cache + new tokens, [B, S, K, H].
         """
         layers = [self.experts[name] for name in self.expert_names]
+        mods = list(modulations) if modulations is not None else [None] * len(layers)
         qs, ks, vs, gates = [], [], [], []
-        for layer, x, cond in zip(layers, xs, conds):
+        for layer, x, cond, mod in zip(layers, xs, conds, mods):
             if x is None:
                 gates.append(None)
                 continue
-            normed, gate = layer.pre_attention_norm(x, cond)
+            normed, gate = layer.pre_attention_norm(x, cond, modulation=None if mod is None else mod[:, 0])
             gates.append(gate)
             qs.append(layer.q_einsum("BTD,NDH->BTNH", normed))
             k, v = layer.kv_einsum("BSD,2KDH->2BSKH", normed)
@@ -265,7 +280,7 @@ class Block(nnx.Module):
 
         out: list[jax.Array | None] = []
         start = 0
-        for layer, x, gate, cond in zip(layers, xs, gates, conds):
+        for layer, x, gate, cond, mod in zip(layers, xs, gates, conds, mods):
             if x is None:
                 out.append(None)
                 continue
@@ -273,7 +288,7 @@ class Block(nnx.Module):
             attn_out = layer.attn_vec_einsum("BTNH,NHD->BTD", encoded[:, start:end])
             start = end
             x = _gated_residual(x, attn_out, gate)
-            normed, ffw_gate = layer.pre_ffw_norm(x, cond)
+            normed, ffw_gate = layer.pre_ffw_norm(x, cond, modulation=None if mod is None else mod[:, 1])
             out.append(_gated_residual(x, layer.mlp(normed), ffw_gate))
         return out, (k, v)
 
@@ -297,6 +312,22 @@ class Embedder(nnx.Module):
 
 
 KVCache = tuple[jax.Array, jax.Array]  # ([L, B, S, K, H], [L, B, S, K, H])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class AdaModulation:
+    """Every adaptive norm's (scale | shift | gate) of one expert, computed from its condition ahead of time
+    (``Transformer.ada_modulation``): ``layers`` [L, *E, 2, 3·D] (axis -2: pre-attention, pre-MLP norm) and
+    ``final`` [*E, 3·D] (the final norm), where *E are the condition's leading axes ([B], or [steps, B]).
+    """
+
+    layers: jax.Array
+    final: jax.Array
+
+    def index(self, i: jax.Array | int) -> AdaModulation:
+        """Entry ``i`` of the first of the *E axes (e.g. one sampler step of [steps, B]): layers [L, ..., 2, 3·D]."""
+        return AdaModulation(self.layers[:, i], self.final[i])
 
 
 class Transformer(nnx.Module):
@@ -354,6 +385,30 @@ class Transformer(nnx.Module):
         """tokens: [B, T] int32 -> [B, T, D0] in the compute dtype."""
         return self.embedder.encode(tokens).astype(self.dtype)
 
+    def ada_modulation(self, name: str, cond: jax.Array) -> AdaModulation:
+        """Expert ``name``'s adaRMS modulations for condition(s) cond [*E, C], in the compute dtype: one matmul per
+        norm kind over all layers (what every norm would compute from ``cond``, see ``RMSNorm.modulate``)."""
+        spec = next((e for e in self.specs if e.name == name), None)
+        if spec is None or spec.adarms_cond_dim is None:
+            raise ValueError(
+                f"ada_modulation: expert {name!r} has no adaptive norms; adaptive experts: "
+                f"{[e.name for e in self.specs if e.adarms_cond_dim is not None]}"
+            )
+        if cond.shape[-1] != spec.adarms_cond_dim:
+            raise ValueError(
+                f"ada_modulation: expert {name!r} takes conditions of width {spec.adarms_cond_dim}, found shape "
+                f"{cond.shape}"
+            )
+        c = cond.astype(self.dtype)
+        per_layer = []
+        for norm in (self.layers.experts[name].pre_attention_norm, self.layers.experts[name].pre_ffw_norm):
+            kernel = norm.modulation.kernel[...].astype(self.dtype)  # [L, C, 3D]
+            bias = norm.modulation.bias[...].astype(self.dtype)  # [L, 3D]
+            bias = bias.reshape(bias.shape[:1] + (1,) * (c.ndim - 1) + bias.shape[1:])
+            per_layer.append(jnp.einsum("...c,lcd->l...d", c, kernel) + bias)
+        final = self.final_norms[name].modulate(cond, self.dtype)
+        return AdaModulation(jnp.stack(per_layer, axis=-2), final)
+
     def __call__(
         self,
         embedded: Sequence[jax.Array | None],
@@ -362,8 +417,11 @@ class Transformer(nnx.Module):
         adarms_cond: Sequence[jax.Array | None] | None = None,
         *,
         kv_cache: KVCache | None = None,
+        modulations: Sequence[AdaModulation | None] | None = None,
     ) -> tuple[list[jax.Array | None], KVCache]:
-        """embedded: per expert [B, T_i, D_i] or None; positions: [B, T]; mask: [B, T, S] with S = cache + T.
+        """embedded: per expert [B, T_i, D_i] or None; positions: [B, T]; mask: [B, T, S] with S = cache + T;
+        modulations: per expert None or its ``ada_modulation`` (layers [L, B, 2, 3·D], final [B, 3·D]), which
+        replaces that expert's ``adarms_cond``.
 
         Returns (per-expert outputs after the final norm, KV cache ([L, B, S, K, H], [L, B, S, K, H])).
         """
@@ -372,16 +430,22 @@ class Transformer(nnx.Module):
                 f"got {len(embedded)} token streams for {len(self.specs)} experts {self.expert_names}"
             )
         conds = list(adarms_cond) if adarms_cond is not None else [None] * len(self.specs)
+        mods = list(modulations) if modulations is not None else [None] * len(self.specs)
+        if len(mods) != len(self.specs):
+            raise ValueError(f"got {len(mods)} modulations for {len(self.specs)} experts {self.expert_names}")
+        layer_mods = [None if m is None else m.layers for m in mods]
         xs = [None if e is None else e.astype(self.dtype) for e in embedded]
         xs, new_cache = scan_stacked(
             self.layers,
-            lambda block, carry, cache: block(carry, positions, mask, conds, cache),
+            lambda block, carry, per_layer: block(carry, positions, mask, conds, per_layer[0], per_layer[1]),
             xs,
-            kv_cache,
+            (kv_cache, layer_mods),
             remat_policy=self.remat_policy,
         )
         outs = [
-            None if x is None else self.final_norms[spec.name](x, cond)[0]
-            for spec, x, cond in zip(self.specs, xs, conds)
+            None
+            if x is None
+            else self.final_norms[spec.name](x, cond, modulation=None if m is None else m.final)[0]
+            for spec, x, cond, m in zip(self.specs, xs, conds, mods)
         ]
         return outs, new_cache

@@ -33,6 +33,20 @@ def posemb_sincos(pos: jax.Array, dim: int, min_period: float, max_period: float
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
+def euler_times(num_steps: int) -> np.ndarray:
+    """The sampler's times [num_steps] float32: 1, 1 + dt, ... (dt = -1/num_steps), accumulated in float32 as a
+    float32 loop counter would (so 1.0, 0.9, ..., 0.1 up to float32 rounding for 10 steps)."""
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int | np.integer) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive Python int (static), found {num_steps!r}")
+    dt = np.float32(-1.0 / num_steps)
+    times = np.empty(int(num_steps), np.float32)
+    t = np.float32(1.0)
+    for i in range(int(num_steps)):
+        times[i] = t
+        t = np.float32(t + dt)
+    return times
+
+
 def sample_flow_time(rng: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
     """t ~ Beta(1.5, 1)·0.999 + 0.001 (leans towards t = 1, the noise end). Returns batch_shape float32."""
     return jax.random.beta(rng, 1.5, 1, batch_shape) * 0.999 + 0.001
@@ -141,17 +155,42 @@ class VLA(nnx.Module):
             cond = ftp1_parts.proprio_condition(self, obs, cond)
         return cond
 
+    def step_modulations(self, obs: Observation, times: jax.Array | np.ndarray) -> gemma.AdaModulation:
+        """adaRMS variants: the action expert's modulations for every sampler time at once, times [S] ->
+        ``AdaModulation`` (layers [L, S, B, 2, 3·D_a], final [S, B, 3·D_a]); ``.index(i)`` is step i's.
+
+        Same numbers as ``time_condition(obs, full((B,), times[i]))`` fed to every norm: the time MLP runs on the S
+        times, the state half of the condition once, and each norm kind's projection is one matmul over all steps.
+        """
+        if not self.cfg.uses_adarms:
+            raise ValueError(f"step_modulations: variant {self.cfg.variant!r} has no adaRMS conditioning")
+        times = jnp.asarray(times, jnp.float32)
+        if times.ndim != 1:
+            raise ValueError(f"step_modulations: expected times of shape [steps], found {times.shape}")
+        b = obs.batch_size
+        emb = self.time_embedding(times)  # [S, W]
+        cond = jnp.broadcast_to(emb[:, None, :], (times.shape[0], b, emb.shape[-1]))
+        if self.cfg.proprio_in_adarms:
+            from ftp1_jax.models import ftp1_parts
+
+            cond = ftp1_parts.proprio_condition(self, obs, cond)
+        return self.llm.ada_modulation("action", cond)
+
+    def _action_segment(self, noisy_actions: jax.Array) -> attention.Segment:
+        """adaRMS variants: the suffix is the projected action chunk alone, one block. [B, AH, AD] -> [B, AH, W_a]."""
+        b, ah = noisy_actions.shape[:2]
+        blocks = np.full(ah, self.suffix_first_block, np.int32)
+        return attention.Segment.create(self.action_in_proj(noisy_actions), jnp.ones((b, ah), bool), blocks)
+
     def embed_suffix(
         self, obs: Observation, noisy_actions: jax.Array, timestep: jax.Array
     ) -> tuple[attention.Segment, jax.Array | None]:
         """noisy_actions [B, AH, AD], timestep [B] -> (suffix segment, adaRMS condition [B, C] or None)."""
+        if self.cfg.uses_adarms:
+            return self._action_segment(noisy_actions), self.time_condition(obs, timestep)
         first = self.suffix_first_block
         action_tokens = self.action_in_proj(noisy_actions)
         b, ah = noisy_actions.shape[:2]
-        if self.cfg.uses_adarms:
-            blocks = np.full(ah, first, np.int32)
-            seg = attention.Segment.create(action_tokens, jnp.ones((b, ah), bool), blocks)
-            return seg, self.time_condition(obs, timestep)
         # pi0: a state token (own block), then action tokens mixed with the time embedding.
         state_token = self.state_proj(obs.state)[:, None, :]
         time_emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
@@ -203,10 +242,25 @@ class VLA(nnx.Module):
         kv_cache: gemma.KVCache,
         cached: attention.Segment,
         x_t: jax.Array,
-        timestep: jax.Array,
+        timestep: jax.Array | None,
+        *,
+        modulation: gemma.AdaModulation | None = None,
     ) -> jax.Array:
-        """Action-expert-only pass against the cached prefix/tactile keys. Returns v [B, AH, AD]."""
-        suffix, cond = self.embed_suffix(obs, x_t, timestep)
+        """Action-expert-only pass against the cached prefix/tactile keys. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD].
+
+        ``modulation`` (adaRMS variants): this step's precomputed ``step_modulations(...).index(i)``; then ``timestep``
+        is not used (pass None).
+        """
+        if modulation is None:
+            if timestep is None:
+                raise ValueError(
+                    "velocity_cached: give the timestep [B] or this step's precomputed modulation"
+                )
+            suffix, cond = self.embed_suffix(obs, x_t, timestep)
+        elif not self.cfg.uses_adarms:
+            raise ValueError(f"velocity_cached: variant {self.cfg.variant!r} takes no adaRMS modulation")
+        else:
+            suffix, cond = self._action_segment(x_t), None
         table = self.block_table()
         mask = jnp.concatenate(
             [
@@ -221,7 +275,8 @@ class VLA(nnx.Module):
         )
         positions = attention.positions_from_valid(suffix.valid, offset=jnp.sum(cached.valid, axis=-1))
         streams = [suffix.tokens if n == "action" else None for n in self.expert_names]
-        outs, _ = self.llm(streams, positions, mask, self._conds(cond), kv_cache=kv_cache)
+        mods = [modulation if n == "action" else None for n in self.expert_names]
+        outs, _ = self.llm(streams, positions, mask, self._conds(cond), kv_cache=kv_cache, modulations=mods)
         return self.action_out_proj(outs[-1][:, -self.action_horizon :]).astype(jnp.float32)
 
     # --- training and sampling -------------------------------------------------------------------------------------
@@ -259,25 +314,59 @@ class VLA(nnx.Module):
         time = sample_flow_time(time_rng, actions.shape[:-2])
         return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
 
-    def sample_actions(
-        self, rng: jax.Array, obs: Observation, *, num_steps: int = 10, noise: jax.Array | None = None
+    def denoise(
+        self,
+        obs: Observation,
+        kv_cache: gemma.KVCache,
+        cached: attention.Segment,
+        noise: jax.Array,
+        *,
+        num_steps: int = 10,
+        unroll: int | bool = 1,
+        precompute: bool = True,
     ) -> jax.Array:
-        """Euler integration from t = 1 (noise) to 0 with the prefix/tactile KV cache. Returns [B, AH, AD]."""
+        """The sampler's step loop against a filled cache (``fill_cache``): ``num_steps`` Euler steps from noise
+        [B, AH, AD] at t = 1 to t = 0 at the times of ``euler_times``. Returns x_0 [B, AH, AD] float32.
+
+        ``precompute`` (adaRMS variants): every step's conditioning (time MLP, proprioception, all adaRMS
+        projections) is computed before the loop (``step_modulations``) instead of inside each step; same numbers up
+        to float32 rounding. ``unroll``: the loop's unroll factor (``jax.lax.fori_loop``; True unrolls it fully).
+        """
+        b = obs.batch_size
+        times = euler_times(num_steps)
+        dt = -1.0 / num_steps
+        mods = self.step_modulations(obs, times) if precompute and self.cfg.uses_adarms else None
+        times_arr = jnp.asarray(times)
+
+        def step(i, x_t):
+            if mods is None:
+                v_t = self.velocity_cached(obs, kv_cache, cached, x_t, jnp.broadcast_to(times_arr[i], (b,)))
+            else:
+                v_t = self.velocity_cached(obs, kv_cache, cached, x_t, None, modulation=mods.index(i))
+            return x_t + dt * v_t
+
+        return jax.lax.fori_loop(0, len(times), step, noise.astype(jnp.float32), unroll=unroll)
+
+    def sample_actions(
+        self,
+        rng: jax.Array,
+        obs: Observation,
+        *,
+        num_steps: int = 10,
+        noise: jax.Array | None = None,
+        unroll: int | bool = 1,
+        precompute: bool = True,
+    ) -> jax.Array:
+        """Euler integration from t = 1 (noise) to 0 with the prefix/tactile KV cache: ``fill_cache`` then
+        ``denoise`` (which takes ``unroll`` and ``precompute``). noise [B, AH, AD] (default: drawn from rng).
+        Returns [B, AH, AD]."""
         b = obs.batch_size
         if noise is None:
             noise = jax.random.normal(rng, (b, self.action_horizon, self.action_dim))
-        dt = -1.0 / num_steps
         kv_cache, cached = self.fill_cache(obs)
-
-        def step(carry):
-            x_t, time = carry
-            v_t = self.velocity_cached(obs, kv_cache, cached, x_t, jnp.broadcast_to(time, (b,)))
-            return x_t + dt * v_t, time + dt
-
-        x_0, _ = jax.lax.while_loop(
-            lambda c: c[1] >= -dt / 2, step, (noise.astype(jnp.float32), jnp.float32(1.0))
+        return self.denoise(
+            obs, kv_cache, cached, noise, num_steps=num_steps, unroll=unroll, precompute=precompute
         )
-        return x_0
 
 
 def masked_mse(sq_err: jax.Array, mask: jax.Array) -> jax.Array:

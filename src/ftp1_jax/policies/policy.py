@@ -390,6 +390,8 @@ class Policy:
         use_domain_condition: bool = False,
         tactile_config: Mapping[str, Any] | None = None,
         metadata: Mapping[str, Any] | None = None,
+        unroll: int | bool = 1,
+        precompute: bool = True,
     ):
         cfg: ModelConfig = model.cfg
         if num_steps < 1:
@@ -399,6 +401,8 @@ class Policy:
         self.domain = domain
         self.norm_stats = list(norm_stats)
         self.num_steps = int(num_steps)
+        self.unroll = unroll  # the sampler's step-loop options (VLA.denoise)
+        self.precompute = bool(precompute)
         self.default_prompt = default_prompt
         self.use_domain_condition = bool(use_domain_condition)
         self.camera_size = tuple(image_size or (cfg.image_size, cfg.image_size))
@@ -618,7 +622,14 @@ class Policy:
     def _sample(self, state: nnx.State, obs: Observation, noise: jax.Array) -> jax.Array:
         self.trace_count += 1
         model = nnx.merge(self._graphdef, state)
-        return model.sample_actions(jax.random.key(0), obs, num_steps=self.num_steps, noise=noise)
+        return model.sample_actions(
+            jax.random.key(0),
+            obs,
+            num_steps=self.num_steps,
+            noise=noise,
+            unroll=self.unroll,
+            precompute=self.precompute,
+        )
 
     def _compiled_for(self, obs: Observation, noise: np.ndarray) -> tuple[Any, float]:
         sig = _signature((obs, noise))
