@@ -99,14 +99,10 @@ def bench_observation(cfg, camera_size: int = 224, seed: int = 0) -> dict:
 
 
 def percentiles(ms: list[float]) -> dict:
-    a = np.asarray(ms)
-    return {
-        "median_ms": float(np.median(a)),
-        "p90_ms": float(np.percentile(a, 90)),
-        "p99_ms": float(np.percentile(a, 99)),
-        "mean_ms": float(a.mean()),
-        "min_ms": float(a.min()),
-    }
+    """median / p90 / p99 / mean / min of per-call milliseconds (``tools.bench.latency_stats``)."""
+    from ftp1_jax.tools.bench import latency_stats  # imports JAX: only after main() chose the platform
+
+    return latency_stats(np.asarray(ms) / 1e3)
 
 
 def time_policy(policy, obs: dict, calls: int, warmup: int) -> dict:

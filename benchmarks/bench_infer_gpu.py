@@ -1,16 +1,26 @@
-"""``Policy.infer`` for the full-size ``ftp1_released`` architecture on the accelerator, in bfloat16.
+"""``Policy.infer`` for the full-size ``ftp1_released`` architecture on the accelerator, in bfloat16, and its
+sampler split into the prefix + tactile pass and the Euler step loop at several batch sizes.
 
-    python benchmarks/bench_infer_gpu.py [--calls 100] [--steps 10]       # on the GPU
+    python benchmarks/bench_infer_gpu.py [--calls 100] [--steps 10] [--batch 1,4,8] [--trace DIR]
+        [--unroll 1|N|full] [--no-precompute] [--command-buffer default|off|while] [--xla-flags "..."]
     python benchmarks/bench_infer_gpu.py --tiny --calls 20                # the same script on CPU, toy sizes
 
 Random weights: the model is built abstractly (``nnx.eval_shape``) and initialised by one jitted function that
 casts every floating parameter to bfloat16 on the device (no float32 copy of the 3B parameters survives on the
-host or device). Inputs, batch 1: two 224x224 uint8 cameras, a GelSight-Mini-like image sensor with 2 pads
+host or device); with ``--tiny`` they are drawn with numpy (``loading.random_params``). Inputs, batch 1: two 224x224 uint8 cameras, a GelSight-Mini-like image sensor with 2 pads
 224x224x3 in areas 0 and 1, a 6-axis F/T (state) in area 15, a 20-token prompt padded to max_token_len; 10
 denoising steps. Prints the compile time, median / p90 / p99 of >= 20 infer calls (each returns numpy, so each
-includes the device sync), peak device memory (``jax.devices()[0].memory_stats()``) and the FLOP count from
-XLA's cost analysis (prefix + tactile pass once, plus ``steps`` action-expert passes). Last line: one JSON
-object.
+includes the device sync), their MFU (analytic sampling FLOPs of ``tools/flops.py`` over the infer median, as a
+fraction of the 989 TFLOP/s dense bf16 peak), peak device memory (``jax.devices()[0].memory_stats()``) and the FLOP count from
+XLA's cost analysis (prefix + tactile pass once, plus ``steps`` action-expert passes).
+
+Then, for every ``--batch`` (the policy's transformed observation repeated B times), the sampler's pieces are
+timed as separately jitted functions with the same math (``tools/bench.py``, the options of
+``bench_sample_gpu.py``): prefix + tactile pass, step loop and whole call, each with compile time, median / p90,
+analytic FLOPs and MFU, chunks/s and peak memory; ``--trace DIR`` adds a profiler trace per batch (DIR/b<B>) and
+its per-kernel summary (kernels per call of each piece, per step). ``--unroll`` / ``--no-precompute`` set the
+sampler options of the policy and of the pieces; ``--command-buffer`` / ``--xla-flags`` set XLA_FLAGS before JAX
+starts. Last line: one JSON object.
 """
 
 from __future__ import annotations
@@ -29,6 +39,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_infer import bench_observation
 from bench_infer import synthetic_stats
 from bench_infer import time_policy
+from bench_sample_gpu import add_sampler_arguments
+from bench_sample_gpu import sampler_report
+
+from ftp1_jax.tools.xla_flags import set_xla_flags
 
 
 def build_config(tiny: bool):
@@ -114,29 +128,47 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="toy sizes (ftp1_debug), to run the script on CPU")
     p.add_argument("--calls", type=int, default=100)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--steps", type=int, default=10)
     p.add_argument("--no-flops", action="store_true", help="skip the cost analysis (two extra compiles)")
+    add_sampler_arguments(p)  # --batch --steps --iters --warmup --unroll --no-precompute --command-buffer ...
     a = p.parse_args(argv)
     if a.calls < 20:
         p.error("--calls must be >= 20")
+    xla_flags = set_xla_flags(a.command_buffer, a.xla_flags)
     if a.tiny:
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     from flax import nnx
 
     from ftp1_jax.policies.policy import Policy
+    from ftp1_jax.tools.bench import mfu
+    from ftp1_jax.tools.bench import tile_batch
+    from ftp1_jax.tools.flops import model_flops
 
     dev = jax.devices()[0]
     cfg = build_config(a.tiny)
     t0 = time.perf_counter()
-    model = init_bf16(cfg)
+    if a.tiny:  # numpy draws: no device init to compile (slow on a CPU)
+        import jax.numpy as jnp
+
+        from ftp1_jax.models.loading import model_from_params
+        from ftp1_jax.models.loading import random_params
+
+        model = model_from_params(cfg, random_params(cfg), dtype=jnp.bfloat16)
+    else:
+        model = init_bf16(cfg)
     init_s = time.perf_counter() - t0
     params = nnx.state(model, nnx.Param)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
     param_bytes = sum(x.nbytes for x in jax.tree.leaves(params))
     mem0 = dev.memory_stats() or {}
-    policy = Policy(model, synthetic_stats(cfg), domain="bench", num_steps=a.steps)
+    policy = Policy(
+        model,
+        synthetic_stats(cfg),
+        domain="bench",
+        num_steps=a.steps,
+        unroll=a.unroll,
+        precompute=not a.no_precompute,
+    )
     del model, params
     obs = bench_observation(cfg, camera_size=224)
     res = time_policy(policy, obs, a.calls, a.warmup)
@@ -144,8 +176,11 @@ def main(argv: list[str] | None = None) -> int:
     res |= {
         "arch": "ftp1_debug (tiny)" if a.tiny else "ftp1_released",
         "device": f"{dev.platform}:{dev.device_kind}",
+        "xla_flags": xla_flags,
         "dtype": "bfloat16",
         "num_steps": a.steps,
+        "unroll": a.unroll,
+        "precompute": not a.no_precompute,
         "batch": 1,
         "init_s": init_s,
         "params": n_params,
@@ -154,14 +189,20 @@ def main(argv: list[str] | None = None) -> int:
         "peak_after_init_gib": _gib(mem0.get("peak_bytes_in_use")),
         "peak_gib": _gib(mem.get("peak_bytes_in_use")),
     }
+    analytic = model_flops(cfg, batch=1, image_pads=2).sampling(a.steps)
+    res["mfu"] = mfu(analytic, res["infer"]["median_ms"] / 1e3)  # of the whole infer call
     if not a.no_flops:
         res |= flop_count(policy, obs)
+    observation, _ = policy.transform(obs)
+    noise = np.asarray(
+        jax.random.normal(jax.random.key(1), (1, cfg.action_horizon, cfg.action_dim)), np.float32
+    )
     r = res["infer"]
     print(
         f"{res['arch']} bf16 on {res['device']}: {n_params / 1e9:.2f} B params ({res['param_gib']:.2f} GiB); "
         f"init {init_s:.1f} s; compile {res['compile_ms'] / 1e3:.1f} s; infer median {r['median_ms']:.1f} ms, "
         f"p90 {r['p90_ms']:.1f}, p99 {r['p99_ms']:.1f} over {a.calls} calls (model {res['model_median_ms']:.1f} ms, "
-        f"host {res['transform_median_ms']:.1f} ms); peak memory {res['peak_gib']} GiB (after init "
+        f"host {res['transform_median_ms']:.1f} ms), MFU {res['mfu']:.3f}; peak memory {res['peak_gib']} GiB (after init "
         f"{res['peak_after_init_gib']} GiB); finite actions: {res['finite']}"
         + (
             ""
@@ -169,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
             else f"; {res['analytic_total_gflop']:.0f} GFLOP per call (analytic; XLA counts "
             f"{res['xla_total_gflop']:.0f}, scanned layers once)"
         )
+    )
+    res["sampler"] = sampler_report(
+        policy._graphdef, policy._state, lambda b: (tile_batch(observation, b), tile_batch(noise, b)), a
     )
     print(json.dumps(res))
     return 0

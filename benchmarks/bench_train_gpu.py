@@ -1,16 +1,19 @@
 """One full-finetune train step of the full-size FTP-1 on one GPU: the trainer's own step (shard_map domain step,
 AdamW with untouched-parameter skipping, bf16 compute copy of float32 master weights).
 
-    python benchmarks/bench_train_gpu.py [--config ftp1_pretrain_small] [--batch 16] [--attention cudnn]
-        [--remat nothing_saveable|dots_with_no_batch_dims_saveable] [--mu-dtype float32|bfloat16]
-        [--iters 20] [--tiny]
+    python benchmarks/bench_train_gpu.py [--config ftp1_pretrain_small] [--batch 16] [--attention cudnn|einsum|xla]
+        [--remat-policy nothing_saveable|dots_with_no_batch_dims_saveable|dots_saveable|everything_saveable]
+        [--mu-dtype float32|bfloat16] [--iters 20] [--warmup 3] [--tiny]
 
 Configuration (issue 8): released FTP-1 size (gemma_small tactile expert), random weights, per-GPU batch 16 of
 2 cameras 224×224, a prompt at max_token_len, a 120-D state, a GelSight-Mini-like sensor with 2 pads of 224×224×3 in
 areas 0 and 1 and a 6-axis F/T in area 15, horizon 32. Prints compile time, median / p90 step time, samples/s, peak
-device memory, and the model FLOPs per step with the achieved fraction of the dense bf16 peak (analytic, from
-``tools/flops.py``; XLA's ``xla_flops_per_step`` counts scanned layers once and undercounts).
-``--tiny`` uses the toy geometry so the script runs on a CPU.
+device memory, MFU (model FLOPs = 3 x the forward FLOPs of ``tools/flops.py`` per sample, as a fraction of the
+989 TFLOP/s dense bf16 peak) and the hardware fraction (``analytic_fraction_of_bf16_peak``: 4 x forward with the
+full recompute of ``nothing_saveable``, 3 x otherwise); XLA's ``xla_flops_per_step`` counts scanned layers once
+and undercounts. ``--remat-policy`` is ``ModelConfig.remat_policy`` (the names of ``models/stacked.py``
+``REMAT_POLICIES``, each a ``jax.checkpoint_policies`` policy); ``--attention`` is ``ModelConfig.attention_impl``.
+``--tiny`` uses the toy geometry so the script runs on a CPU (``cudnn`` becomes ``xla`` there).
 """
 
 from __future__ import annotations
@@ -26,13 +29,17 @@ from jax.sharding import NamedSharding
 
 from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.stacked import REMAT_POLICIES
+from ftp1_jax.tools.bench import BF16_DENSE_PEAK_TFLOPS
+from ftp1_jax.tools.bench import latency_stats
+from ftp1_jax.tools.bench import mfu
+from ftp1_jax.tools.bench import peak_memory_gib
+from ftp1_jax.tools.flops import model_flops
 from ftp1_jax.tools.flops import train_step_flops
 from ftp1_jax.training import domain_step
 from ftp1_jax.training import init as train_init
 from ftp1_jax.training import sharding
 from ftp1_jax.training.config import get_config
-
-H100_BF16_DENSE_TFLOPS = 989.0
 
 
 def make_batch(model_cfg, rows: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -60,18 +67,26 @@ def make_batch(model_cfg, rows: int, seed: int = 0) -> dict[str, np.ndarray]:
     return b
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--config", default="ftp1_pretrain_small")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--attention", default="cudnn", choices=["einsum", "xla", "cudnn"])
-    parser.add_argument("--remat", default="nothing_saveable")
+    parser.add_argument(
+        "--remat-policy",
+        "--remat",
+        dest="remat",
+        default="nothing_saveable",
+        choices=sorted(REMAT_POLICIES),
+        help="ModelConfig.remat_policy of the scanned layers",
+    )
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--mu-dtype", default="float32", choices=["float32", "bfloat16"])
     parser.add_argument("--tiny", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     cfg = get_config(args.config)
     size = 16 if args.tiny else 224
@@ -110,7 +125,7 @@ def main() -> None:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
-    for _ in range(3):
+    for _ in range(args.warmup):
         state, metrics = compiled(state, batch)
     jax.block_until_ready(metrics)
     times = []
@@ -119,13 +134,13 @@ def main() -> None:
         state, metrics = compiled(state, batch)
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t)
-    ms = np.asarray(times) * 1e3
-    med = float(np.median(ms))
-    analytic = train_step_flops(
-        model_cfg, batch=args.batch * n, image_pads=2, remat=args.remat == "nothing_saveable"
-    )
-    stats = jax.devices()[0].memory_stats() or {}
-    peak = stats.get("peak_bytes_in_use")
+    stats = latency_stats(times)
+    med_s = stats["median_ms"] / 1e3
+    rows = args.batch * n
+    hardware = train_step_flops(model_cfg, batch=rows, image_pads=2, remat=args.remat == "nothing_saveable")
+    c = model_flops(model_cfg, batch=1, image_pads=2)
+    model_per_sample = 3.0 * (c.prefix + c.tactile + c.suffix_step)  # forward + backward, no recompute
+    peak = peak_memory_gib()
     print(
         json.dumps(
             {
@@ -138,19 +153,19 @@ def main() -> None:
                 "mu_dtype": args.mu_dtype,
                 "init_s": round(init_s, 1),
                 "compile_s": round(compile_s, 1),
-                "median_ms": round(med, 1),
-                "p90_ms": round(float(np.percentile(ms, 90)), 1),
-                "samples_per_s": round(args.batch * n / (med / 1e3), 2),
-                "peak_memory_gib": round(peak / 2**30, 2) if peak else None,
+                "median_ms": round(stats["median_ms"], 2),
+                "p90_ms": round(stats["p90_ms"], 2),
+                "samples_per_s": round(rows / med_s, 2),
+                "samples_per_s_per_device": round(args.batch / med_s, 2),
+                "peak_memory_gib": None if peak is None else round(peak, 2),
                 "loss": float(np.asarray(metrics["loss"])),
-                "analytic_flops_per_step": analytic,
-                "analytic_fraction_of_bf16_peak": round(
-                    analytic / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4
-                ),
+                "model_flops_per_sample": model_per_sample,
+                "mfu": mfu(model_per_sample * rows / n, med_s),
+                "analytic_flops_per_step": hardware,
+                "analytic_fraction_of_bf16_peak": mfu(hardware / n, med_s),
+                "peak_tflops": BF16_DENSE_PEAK_TFLOPS,
                 "xla_flops_per_step": flops,
-                "fraction_of_bf16_peak": round(flops / (med / 1e3) / (H100_BF16_DENSE_TFLOPS * 1e12), 4)
-                if flops == flops
-                else None,
+                "fraction_of_bf16_peak": mfu(flops, med_s) if flops == flops else None,
             }
         )
     )

@@ -1,0 +1,120 @@
+"""Every GPU benchmark runs on CPU with --tiny and prints what it promises (values checked, not timed)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+def run_benchmark(script: str, *args: str) -> tuple[dict, str]:
+    """Run benchmarks/<script> on one CPU device; returns (its last line as JSON, its whole stdout)."""
+    env = dict(os.environ)
+    env.update(
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="",  # one device (the test session simulates 8)
+        PYTHONPATH=os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]),
+        JAX_COMPILATION_CACHE_DIR=os.environ.get("FTP1_JAX_CACHE_DIR", str(REPO / ".jax_cache")),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+    )
+    done = subprocess.run(
+        [sys.executable, f"benchmarks/{script}", "--tiny", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    return json.loads(done.stdout.strip().splitlines()[-1]), done.stdout
+
+
+def _check_sampler_result(res: dict, batch: int, steps: int = 10) -> None:
+    assert res["batch"] == batch and res["num_steps"] == steps
+    for piece in ("prefix", "steps", "sample"):
+        p = res[piece]
+        assert p["compile_s"] > 0 and 0 < p["min_ms"] <= p["median_ms"] <= p["p90_ms"] <= p["p99_ms"]
+        assert p["mfu"] == pytest.approx(p["analytic_flops"] / (p["median_ms"] / 1e3) / 989e12)
+    assert res["sample"]["analytic_flops"] == pytest.approx(
+        res["prefix"]["analytic_flops"] + res["steps"]["analytic_flops"]
+    )
+    assert res["chunks_per_s"] == pytest.approx(batch / (res["sample"]["median_ms"] / 1e3))
+    assert res["step_ms"] == pytest.approx(res["steps"]["median_ms"] / steps)
+    assert res["peak_memory_gib"] is None  # the CPU backend reports no memory stats
+
+
+@pytest.mark.slow
+def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_path):
+    out, text = run_benchmark(
+        "bench_sample_gpu.py", "--batch", "2", "--iters", "3", "--warmup", "1", "--trace", str(tmp_path)
+    )
+    assert out["preset"] == "ftp1_debug" and out["xla_flags"] == ""
+    (res,) = out["results"]
+    _check_sampler_result(res, batch=2)
+    assert res["precompute"] is True and res["unroll"] == 1
+    k = res["kernels"]
+    assert k["source"] == "cpu_hlo_ops" and pathlib.Path(k["file"]).is_relative_to(tmp_path / "b2")
+    assert {name: p["calls"] for name, p in k["pieces"].items()} == {"prefix": 3, "steps": 3, "sample": 3}
+    assert all(p["kernels_per_call"] > 0 and p["kernel_ms_per_call"] > 0 for p in k["pieces"].values())
+    assert k["kernels_per_step"] == pytest.approx(k["pieces"]["steps"]["kernels_per_call"] / 10)
+    assert "batch 2: sample" in text
+
+
+@pytest.mark.slow
+def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler():
+    out, _ = run_benchmark(
+        "bench_infer_gpu.py", "--calls", "20", "--iters", "3", "--warmup", "1", "--no-flops", "--unroll", "2"
+    )
+    assert out["finite"] is True and out["num_compiled"] == 1 and out["calls"] == 20
+    assert out["unroll"] == 2 and out["precompute"] is True
+    assert out["infer"]["median_ms"] >= out["model_median_ms"] > 0
+    assert 0 < out["mfu"] < 1e-2  # a toy model on a CPU
+    (res,) = out["sampler"]
+    _check_sampler_result(res, batch=1)
+    assert res["unroll"] == 2
+
+
+@pytest.mark.slow
+def test_bench_train_gpu_tiny_takes_a_remat_policy():
+    out, _ = run_benchmark(
+        "bench_train_gpu.py",
+        "--batch",
+        "2",
+        "--iters",
+        "2",
+        "--warmup",
+        "1",
+        "--remat-policy",
+        "dots_with_no_batch_dims_saveable",
+        "--attention",
+        "einsum",
+    )
+    assert out["remat"] == "dots_with_no_batch_dims_saveable" and out["attention"] == "einsum"
+    assert out["loss"] == out["loss"] and out["loss"] > 0
+    med_s = out["median_ms"] / 1e3
+    assert out["samples_per_s"] == pytest.approx(2 / med_s, rel=1e-2)
+    assert out["mfu"] == pytest.approx(2 * out["model_flops_per_sample"] / med_s / 989e12, rel=1e-2)
+    # without full recompute the hardware count is the model count (3 x forward)
+    assert out["analytic_flops_per_step"] == pytest.approx(2 * out["model_flops_per_sample"])
+
+
+@pytest.mark.slow
+def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path):
+    out, text = run_benchmark("bench_train_e2e.py", "--data-dir", str(tmp_path / "data"))
+    assert out["config"] == "ftp1_toy (tiny)" and out["global_batch"] == 2 and out["horizon"] == 32
+    assert out["e2e"]["steps"] == 4 and out["step_only"]["steps"] == 4
+    for phase in ("e2e", "step_only"):
+        assert out[phase]["samples_per_s"] == pytest.approx(2 / (out[phase]["median_ms"] / 1e3))
+    assert out["loader_alone"]["batches"] == 2 and out["loader_alone"]["samples"] == 4
+    assert out["loader_alone"]["samples_per_s"] > 0 and out["loader_cores_for_step_only_rate"] > 0
+    assert out["e2e_over_step_only"] == pytest.approx(
+        out["e2e"]["samples_per_s"] / out["step_only"]["samples_per_s"]
+    )
+    assert (tmp_path / "data" / "BenchGripper" / "data.zarr" / "meta" / "episode_ends" / ".zarray").exists()
+    assert "end to end" in text
