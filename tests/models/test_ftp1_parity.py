@@ -64,7 +64,7 @@ def test_cached_and_joint_velocity_agree(ftp1_prediction):
     _, pred, _ = ftp1_prediction
     for b in sorted({k.split("/")[0] for k in pred if k.startswith("b")}):
         np.testing.assert_allclose(pred[f"{b}/velocity/v_cached"], pred[f"{b}/velocity/v_joint"], atol=2e-5)
-        # The step-by-step sampler ends where the model's while_loop sampler ends.
+        # The step-by-step sampler ends where the model's sampler (VLA.sample_actions) ends.
         np.testing.assert_allclose(pred[f"{b}/sample/x_steps"][-1], pred[f"{b}/sample/actions"], atol=1e-5)
 
 

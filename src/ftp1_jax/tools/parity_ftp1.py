@@ -120,7 +120,7 @@ def _compute(model, obs: Observation, g: dict[str, jax.Array]) -> dict[str, jax.
     out["velocity/adarms_cond"] = model.time_condition(obs, t)
     out["velocity/state_encoder_out"] = model.state_encoder(obs.state.reshape(b, -1, obs.state.shape[-1]))
 
-    # The sampler step by step (FTP-1's loop: t from 1.0, t += dt in float32), and our while_loop sampler.
+    # The sampler step by step (FTP-1's loop: t from 1.0, t += dt in float32), and our sampler (VLA.sample_actions).
     dt = jnp.float32(-1.0 / NUM_STEPS)
 
     def euler(carry, _):
