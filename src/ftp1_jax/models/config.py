@@ -18,6 +18,7 @@ from typing import Any
 
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
+from ftp1_jax.models.lora import LoRAConfig
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
@@ -82,6 +83,8 @@ class ModelConfig:
     # Build the shared T3 image trunk even without an image sensor (None: only when some sensor is of type image),
     # so that a checkpoint's trunk can be kept for sensors added at fine-tuning.
     tactile_shared_trunk: bool | None = None
+    # LoRA adapters on some experts' attention / MLP weights (models/lora.py); the default has none.
+    lora: LoRAConfig = dataclasses.field(default_factory=LoRAConfig)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -94,6 +97,16 @@ class ModelConfig:
         )
         object.__setattr__(self, "tactile_sensors", sensors)
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
+        if isinstance(self.lora, dict):
+            object.__setattr__(self, "lora", LoRAConfig.from_dict(self.lora))
+        if not isinstance(self.lora, LoRAConfig):
+            raise ValueError(f"model config lora: expected a LoRA table, found {self.lora!r}")
+        names = ["vlm", "tactile", "action"] if self.variant == "ftp1" else ["vlm", "action"]
+        unknown = [e for e in self.lora.experts if e not in names]
+        if unknown:
+            raise ValueError(
+                f"lora.experts {unknown}: the {self.variant} model has the experts {names}; pick among those"
+            )
 
     # --- derived -------------------------------------------------------------------------------------------------
     @property
@@ -155,7 +168,8 @@ class ModelConfig:
             specs.append(gemma.ExpertSpec("tactile", self.tactile_expert))
         cond = self.adarms_cond_dim if self.uses_adarms else None
         specs.append(gemma.ExpertSpec("action", self.action_expert, adarms_cond_dim=cond))
-        return specs
+        adapted = self.lora.experts if isinstance(self.lora, LoRAConfig) else ()
+        return [dataclasses.replace(s, lora=self.lora) if s.name in adapted else s for s in specs]
 
     # --- construction --------------------------------------------------------------------------------------------
     def create(self, rngs):
@@ -167,6 +181,10 @@ class ModelConfig:
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
+    def without_lora(self) -> ModelConfig:
+        """This config with no adapters: the model that ``lora.merge_lora_params`` of its params fits."""
+        return dataclasses.replace(self, lora=dataclasses.replace(self.lora, experts=()))
+
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
         """Build from a plain dict (e.g. a TOML table); unknown keys are an error naming them."""
@@ -177,6 +195,8 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model config field(s) {unknown}; known fields: {sorted(names)}")
         start = get_model_config(base) if base else cls()
+        if isinstance(d.get("lora"), dict):  # a partial table (e.g. one CLI override) keeps the other values
+            d["lora"] = LoRAConfig.from_dict(d["lora"], base=start.lora)
         return dataclasses.replace(start, **d)
 
     def to_dict(self) -> dict:

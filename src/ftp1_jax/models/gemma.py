@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ftp1_jax.models import lora as lora_lib
 from ftp1_jax.models.stacked import make_stacked
 from ftp1_jax.models.stacked import scan_stacked
 
@@ -74,21 +75,51 @@ class ExpertSpec:
 
     ``adarms_cond_dim`` set means every norm of this expert is adaptive (scale/shift/gate from a condition vector of
     that width, zero-initialised), as pi0.5's and FTP-1's action expert; ``None`` means plain RMSNorm.
+    ``lora`` set gives this expert's ``lora.targets`` LoRA adapters (``lora.py``).
     """
 
     name: str
     config: GemmaConfig
     adarms_cond_dim: int | None = None
+    lora: lora_lib.LoRAConfig | None = None
+
+    def lora_for(self, target: str) -> lora_lib.LoRAConfig | None:
+        """This expert's LoRA config when ``target`` is adapted, else None."""
+        return self.lora if self.lora is not None and target in self.lora.targets else None
 
 
 class Einsum(nnx.Module):
-    """A weight ``w`` of a fixed shape applied with an einsum equation; computed in the input dtype."""
+    """A weight ``w`` of a fixed shape applied with an einsum equation; computed in the input dtype.
 
-    def __init__(self, shape: tuple[int, ...], init: nnx.Initializer, *, rngs: nnx.Rngs):
+    With ``lora`` (and ``target``, a name of ``lora.LORA_TARGETS``) it also holds the factors ``lora_a`` / ``lora_b``
+    and adds their output; the equation must then have the target's layout (``lora.FACTORISATIONS``)."""
+
+    def __init__(
+        self,
+        shape: tuple[int, ...],
+        init: nnx.Initializer,
+        *,
+        rngs: nnx.Rngs,
+        lora: lora_lib.LoRAConfig | None = None,
+        target: str | None = None,
+    ):
         self.w = nnx.Param(init(rngs.params(), shape, jnp.float32))
+        self.target = target
+        self.lora_scaling = None if lora is None else lora.scaling
+        if lora is not None:
+            if target not in lora_lib.LORA_TARGETS:
+                raise ValueError(
+                    f"Einsum: LoRA target must be one of {lora_lib.LORA_TARGETS}, found {target!r}"
+                )
+            self.lora_a, self.lora_b = lora_lib.init_factors(target, shape, lora, rngs)
 
     def __call__(self, eqn: str, x: jax.Array) -> jax.Array:
-        return jnp.einsum(eqn, x, self.w[...].astype(x.dtype))
+        y = jnp.einsum(eqn, x, self.w[...].astype(x.dtype))
+        if self.lora_scaling is None:
+            return y
+        return y + lora_lib.adapter_output(
+            self.target, x, self.lora_a[...], self.lora_b[...], self.lora_scaling
+        )
 
 
 class RMSNorm(nnx.Module):
@@ -130,18 +161,53 @@ class RMSNorm(nnx.Module):
 
 
 class FeedForward(nnx.Module):
-    """Gated-GELU MLP: ``(gelu(x·W0) * (x·W1)) · W_linear`` with ``gating_einsum`` of shape (2, D, F)."""
+    """Gated-GELU MLP: ``(gelu(x·W0) * (x·W1)) · W_linear`` with ``gating_einsum`` of shape (2, D, F).
 
-    def __init__(self, width: int, hidden: int, *, rngs: nnx.Rngs):
+    ``lora_gating`` / ``lora_linear`` add LoRA factors beside the weights (``gating_einsum_lora_a``, ...)."""
+
+    def __init__(
+        self,
+        width: int,
+        hidden: int,
+        *,
+        rngs: nnx.Rngs,
+        lora_gating: lora_lib.LoRAConfig | None = None,
+        lora_linear: lora_lib.LoRAConfig | None = None,
+    ):
         init = nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,))
         self.gating_einsum = nnx.Param(init(rngs.params(), (2, width, hidden), jnp.float32))
         self.linear = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (hidden, width), jnp.float32))
+        self.gating_scaling = None if lora_gating is None else lora_gating.scaling
+        self.linear_scaling = None if lora_linear is None else lora_linear.scaling
+        if lora_gating is not None:
+            self.gating_einsum_lora_a, self.gating_einsum_lora_b = lora_lib.init_factors(
+                "gating_einsum", (2, width, hidden), lora_gating, rngs
+            )
+        if lora_linear is not None:
+            self.linear_lora_a, self.linear_lora_b = lora_lib.init_factors(
+                "linear", (hidden, width), lora_linear, rngs
+            )
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: [B, T, D] -> [B, T, D]."""
         w = self.gating_einsum[...].astype(x.dtype)
-        activations = jax.nn.gelu(jnp.dot(x, w[0])) * jnp.dot(x, w[1])
-        return jnp.dot(activations, self.linear[...].astype(x.dtype))
+        gate, up = jnp.dot(x, w[0]), jnp.dot(x, w[1])
+        if self.gating_scaling is not None:
+            delta = lora_lib.adapter_output(
+                "gating_einsum",
+                x,
+                self.gating_einsum_lora_a[...],
+                self.gating_einsum_lora_b[...],
+                self.gating_scaling,
+            )
+            gate, up = gate + delta[0], up + delta[1]
+        activations = jax.nn.gelu(gate) * up
+        out = jnp.dot(activations, self.linear[...].astype(x.dtype))
+        if self.linear_scaling is not None:
+            out = out + lora_lib.adapter_output(
+                "linear", activations, self.linear_lora_a[...], self.linear_lora_b[...], self.linear_scaling
+            )
+        return out
 
 
 class ExpertLayer(nnx.Module):
@@ -154,19 +220,31 @@ class ExpertLayer(nnx.Module):
             (c.num_heads, c.width, c.head_dim),
             nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,)),
             rngs=rngs,
+            lora=spec.lora_for("q_einsum"),
+            target="q_einsum",
         )
         self.kv_einsum = Einsum(
             (2, c.num_kv_heads, c.width, c.head_dim),
             nnx.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
             rngs=rngs,
+            lora=spec.lora_for("kv_einsum"),
+            target="kv_einsum",
         )
         self.attn_vec_einsum = Einsum(
             (c.num_heads, c.head_dim, c.width),
             nnx.initializers.lecun_normal(in_axis=(-3, -2), out_axis=-1),
             rngs=rngs,
+            lora=spec.lora_for("attn_vec_einsum"),
+            target="attn_vec_einsum",
         )
         self.pre_ffw_norm = RMSNorm(c.width, spec.adarms_cond_dim, rngs=rngs)
-        self.mlp = FeedForward(c.width, c.mlp_dim, rngs=rngs)
+        self.mlp = FeedForward(
+            c.width,
+            c.mlp_dim,
+            rngs=rngs,
+            lora_gating=spec.lora_for("gating_einsum"),
+            lora_linear=spec.lora_for("linear"),
+        )
 
 
 def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
