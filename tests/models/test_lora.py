@@ -33,9 +33,9 @@ def _batch(cfg: ModelConfig, rows: int = 2, seed: int = 0) -> dict[str, np.ndarr
     for cam in cfg.image_keys:
         b[f"images/{cam}"] = rng.integers(0, 256, (rows, 40, 40, 3), dtype=np.uint8)
         b[f"image_masks/{cam}"] = np.ones(rows, bool)
-    for s in cfg.tactile_sensors:
+    for i, s in enumerate(cfg.tactile_sensors):  # two areas each, distinct slots per sensor
         b[f"tactile/{s.key}"] = rng.standard_normal((rows, 1, 2, *s.shape)).astype(np.float32)
-        b[f"tactile_area/{s.key}"] = np.tile(np.array([[0, 1]], np.int32), (rows, 1))
+        b[f"tactile_area/{s.key}"] = np.tile(np.array([[2 * i, 2 * i + 1]], np.int32), (rows, 1))
         b[f"tactile_present/{s.key}"] = np.ones(rows, bool)
     return numeric_only(tokenize_batch(b, ByteTokenizer(cfg.vocab_size, cfg.token_len)))
 

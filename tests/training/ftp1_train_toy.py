@@ -39,6 +39,8 @@ class ToyModelConfig:
     dtype: str = "float32"
     attention_impl: str = "einsum"
     tokenizer_path: str | None = None
+    tactile_shared_trunk: Any = None
+    lora: Any = None  # accepted (configs with [model.lora]); the toy has no adapters
     width: int = 32
 
     def create(self, rngs: nnx.Rngs) -> ToyModel:

@@ -14,6 +14,8 @@ NAMES = [
     "ftp1_pretrain_small",
     "ftp1_finetune",
     "ftp1_finetune_unseen",
+    "ftp1_finetune_lora",
+    "pi05_finetune_lora",
     "pi05",
     "tactile_vla",
     "ftp_pi05",
@@ -61,6 +63,38 @@ def test_paper_numbers():
     assert _get("pi05").model.variant == "pi05" and _get("tactile_vla").model.variant == "tactile_vla"
     assert _get("ftp_pi05").init.pi05_checkpoint and _get("ftp_pi05").model.variant == "ftp1"
     assert _get("ntp1_pretrain").model.variant == "pi05" and _get("ntp1").model.variant == "ftp1"
+
+
+def test_lora_configs():
+    lo = _get("ftp1_finetune_lora")
+    assert lo.model.lora["experts"] == ["vlm", "tactile", "action"] and lo.model.lora["rank"] == 16
+    assert (
+        lo.model.tactile_expert_variant == "gemma_small" and lo.model.vlm_variant == "gemma_2b"
+    )  # as released
+    assert (lo.batch_size, lo.sharding.fsdp, lo.sharding.frozen_dtype) == (16, 1, "bfloat16")
+    assert "^tactile/encoders/" in lo.init.trainable and not any(
+        p.startswith("^img") for p in lo.init.trainable
+    )
+    assert lo.init.ftp1_checkpoint == "checkpoints/ftp1_released" and lo.init.pi05_checkpoint == ""
+    unseen = _get("ftp1_finetune_unseen")
+    assert unseen.model.lora == lo.model.lora and unseen.init.trainable == lo.init.trainable
+    assert unseen.init.allow_missing == ("^tactile/encoders/",) and unseen.data.mixture == "unseen_sensor"
+    pi = _get("pi05_finetune_lora")
+    assert pi.model.variant == "pi05" and pi.model.lora["experts"] == ["vlm", "action"]
+    assert pi.init.pi05_checkpoint and "^action_in_proj/" in pi.init.reinit
+
+
+def test_a_toml_file_as_the_config(tmp_path):
+    user = tmp_path / "my_robot.toml"
+    user.write_text('base = "ftp1_toy"\nnum_train_steps = 7\n[schedule]\npeak_lr = 0.5\n')
+    cfg = _get(str(user))
+    assert cfg.name == "my_robot" and cfg.num_train_steps == 7 and cfg.schedule.peak_lr == 0.5
+    assert cfg.batch_size == 8  # from ftp1_toy
+    (tmp_path / "child.toml").write_text('base = "my_robot.toml"\nseed = 5\n')  # a path base sits beside it
+    child = _get(str(tmp_path / "child.toml"))
+    assert (child.name, child.seed, child.num_train_steps) == ("child", 5, 7)
+    with pytest.raises(_config.ConfigError, match=r"config file .*nope\.toml does not exist"):
+        _get(str(tmp_path / "nope.toml"))
 
 
 def test_overrides_parse_by_field_type():
@@ -123,7 +157,7 @@ def test_config_round_trips_to_json():
     cfg = _get("ftp1_finetune_unseen")
     d = _config.config_to_dict(cfg)
     assert d["name"] == "ftp1_finetune_unseen" and d["model"]["action_dim"] == 120
-    assert d["init"]["allow_missing"] == ["^tactile/encoders/"] and d["schedule"]["decay_lr"] == 5e-6
+    assert d["init"]["allow_missing"] == ["^tactile/encoders/"] and d["schedule"]["decay_lr"] == 1e-5
 
 
 def test_default_section_types_point_at_the_owners():

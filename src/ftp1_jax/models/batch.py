@@ -73,6 +73,73 @@ def observation_from_batch(
     return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
 
 
+def _parse_tactile_key(key: str, values: np.ndarray) -> tuple[str, str, tuple[int, ...]]:
+    """(sensor, type, per-area shape) of a batch's ``tactile/<key>`` array (R, T, N, *D)."""
+    shape = tuple(int(d) for d in np.shape(values)[3:])
+    suffix = "_" + "_".join(str(d) for d in shape)
+    head = key[: -len(suffix)] if key.endswith(suffix) else key
+    sensor, _, ttype = head.rpartition("_")
+    return sensor or head, ttype, shape
+
+
+def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:
+    """Host-side check of a trainer batch against the model, before anything is compiled.
+
+    The action layout (``actions`` (R, H, A) with A = ``model.action_dim``, H = ``model.action_horizon``) and the
+    tactile encoders: every ``tactile/<K>`` of the batch needs an encoder with key K in ``model.tactile_sensors``,
+    and every encoder needs ``tactile_present/<K>`` in the batch. Raises ValueError naming the field to change."""
+    actions = np.shape(batch["actions"]) if "actions" in batch else None
+    if actions is None or len(actions) != 3:
+        raise ValueError(f"batch 'actions': expected (rows, horizon, action_dim), found {actions}")
+    if actions[2] != cfg.action_dim:
+        raise ValueError(
+            f"wrong action layout: the data's actions are {actions[2]}-D (batch 'actions' {actions}), the model's "
+            f"model.action_dim is {cfg.action_dim}. FTP-1's data is in the unified 120-D action space "
+            "(docs/data.md): set model.action_dim = 120; a checkpoint with another width (pi0.5's 32) needs "
+            'init.reinit = ["^action_in_proj/", "^action_out_proj/"] as configs/train/pi05.toml has'
+        )
+    if actions[1] != cfg.action_horizon:
+        raise ValueError(
+            f"the data's action chunks are {actions[1]} steps (data.action_horizon), the model predicts "
+            f"{cfg.action_horizon} (model.action_horizon); set both to the same value"
+        )
+    if not cfg.has_tactile:
+        return
+    model_keys = {s.key: s for s in cfg.tactile_sensors}
+    problems = []
+    for name in sorted(k for k in batch if k.startswith("tactile/")):
+        key = name.split("/", 1)[1]
+        if key in model_keys:
+            continue
+        sensor, ttype, shape = _parse_tactile_key(key, batch[name])
+        same = [s for s in cfg.tactile_sensors if s.sensor == sensor]
+        entry = f'{{ sensor = "{sensor}", type = "{ttype}", shape = {list(shape)} }}'
+        if same:
+            have = ", ".join(f"type {s.type!r} shape {list(s.shape)}" for s in same)
+            problems.append(
+                f"sensor shape mismatch for {sensor}: the data has type {ttype!r} with per-area shape "
+                f"{list(shape)} (tokenizer key {key}), model.tactile_sensors has {have}; use {entry}"
+            )
+        else:
+            problems.append(
+                f"the data has sensor {sensor} ({ttype}, per-area shape {list(shape)}, tokenizer key {key}) but "
+                f"the model has no encoder for it; add {entry} to model.tactile_sensors"
+            )
+    for key in sorted(model_keys):
+        if f"tactile_present/{key}" not in batch:
+            s = model_keys[key]
+            problems.append(
+                f"model.tactile_sensors lists {s.sensor} ({s.type}, shape {list(s.shape)}, key {key}) but no "
+                "domain of the data has it; remove it from model.tactile_sensors or fix its shape"
+            )
+    if problems:
+        raise ValueError(
+            "the data's tactile sensors do not match the model's encoders:\n  "
+            + "\n  ".join(problems)
+            + f"\nmodel encoders: {sorted(model_keys) or 'none'}"
+        )
+
+
 def normalize_tactile_on_device(
     values: jax.Array, affine: jax.Array, clip: jax.Array, areas: jax.Array
 ) -> jax.Array:

@@ -44,6 +44,7 @@ from ftp1_jax.data.errors import DataError
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.loading import model_from_params
+from ftp1_jax.models.lora import merge_lora_params
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
 from ftp1_jax.policies import robots as robots_lib
@@ -715,7 +716,11 @@ def create_trained_policy(
     domain, stats = assets.stats_for(domain)
     if dtype is not None:
         cfg = cfg.replace(dtype=str(jnp.dtype(dtype)))
-    model = model_from_params(cfg, assets.load_params(), dtype=None if dtype is None else jnp.dtype(dtype))
+    params = assets.load_params()
+    if cfg.lora.active:  # a LoRA training step: serve the merged weights (exports are merged already)
+        params = merge_lora_params(params, cfg.lora)
+        cfg = cfg.without_lora()
+    model = model_from_params(cfg, params, dtype=None if dtype is None else jnp.dtype(dtype))
     from ftp1_jax.models.batch import make_tokenizer
 
     # The tokenizer training used: sentencepiece when a file is known, the byte tokenizer for toy vocabularies.

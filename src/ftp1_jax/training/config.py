@@ -86,6 +86,10 @@ class ShardingConfig:
     data: int = -1  # -1: all devices not used by fsdp
     fsdp: int = 1
     compute_dtype: str = "float32"  # dtype of the gathered compute copy of the weights
+    # Storage dtype of the parameters that do not train (frozen by init.freeze, or outside LoRA's trainable set).
+    # The step casts them to compute_dtype anyway, so "bfloat16" with a bfloat16 compute_dtype loses nothing the
+    # step sees and halves their memory; exports are written in float32 either way.
+    frozen_dtype: str = "float32"
     distributed: bool = False  # call jax.distributed.initialize() (multi-host)
     min_shard_bytes: int = 4 * 2**20
     param_rules: tuple[tuple[str, str], ...] = ((".*", "auto"),)
@@ -121,6 +125,9 @@ class InitConfig:
     ftp1_checkpoint: str = ""  # an FTP-1 params export (scripts/train.py writes one per run)
     t3_checkpoint: str = ""  # T3 trunk + encoders, for the shared image trunk
     freeze: tuple[str, ...] = ()  # parameters that do not train
+    # When non-empty, or when the model has LoRA adapters: only the adapters (models/lora.py) and the parameters
+    # matching these patterns train; every other parameter is frozen. Empty without adapters: everything trains.
+    trainable: tuple[str, ...] = ()
     reinit: tuple[str, ...] = ()  # parameters kept at their fresh init although a checkpoint has them
     allow_missing: tuple[str, ...] = ()  # parameters a checkpoint may lack (they keep their fresh init)
 
@@ -204,10 +211,24 @@ def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def is_config_path(name: str) -> bool:
+    """True when `name` names a TOML file (`my_robot.toml`, `configs/x.toml`) rather than a config in config_dir."""
+    return name.endswith(".toml")
+
+
+def config_name(name: str) -> str:
+    """The config's name: the file stem for a path, else `name` itself."""
+    return pathlib.Path(name).stem if is_config_path(name) else name
+
+
 def _load_toml_chain(name: str, config_dir: pathlib.Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The merged tables of `name` and its `base` chain. `name` is a config in `config_dir` or a path to a TOML
+    file (a user's own config); a `base` name is looked up in `config_dir`, a `base` path beside the file."""
     if name in seen:
         raise ConfigError(f"config inheritance cycle: {' -> '.join((*seen, name))}")
-    path = config_dir / f"{name}.toml"
+    path = pathlib.Path(name) if is_config_path(name) else config_dir / f"{name}.toml"
+    if is_config_path(name) and not path.is_file():
+        raise ConfigError(f"config file {path} does not exist (a path given as --config must be a TOML file)")
     if not path.is_file():
         names = available_configs(config_dir)
         close = difflib.get_close_matches(name, names, n=1)
@@ -223,6 +244,8 @@ def _load_toml_chain(name: str, config_dir: pathlib.Path, seen: tuple[str, ...] 
     base = raw.pop("base", None)
     if base is None:
         return raw
+    if is_config_path(base) and not pathlib.Path(base).is_absolute():
+        base = str(path.parent / base)  # a file's base file sits beside it
     return _deep_merge(_load_toml_chain(base, config_dir, (*seen, name)), raw)
 
 
@@ -417,13 +440,14 @@ def get_config(
     section_types: Mapping[str, type] | None = None,
     config_dir: pathlib.Path = CONFIG_DIR,
 ) -> TrainConfig:
-    """Load `configs/train/<name>.toml` (following `base`), apply `{"a.b": "value"}` overrides, validate."""
+    """Load `configs/train/<name>.toml`, or the TOML file `name` when it ends in `.toml` (following `base`),
+    apply `{"a.b": "value"}` overrides, validate."""
     raw = _load_toml_chain(name, config_dir)
-    raw.setdefault("name", name)
-    if raw["name"] != name:
-        raise ConfigError(
-            f"{config_dir / (name + '.toml')}: sets name={raw['name']!r}; the name is the file stem"
-        )
+    stem = config_name(name)
+    raw.setdefault("name", stem)
+    if raw["name"] != stem:
+        where = name if is_config_path(name) else config_dir / (name + ".toml")
+        raise ConfigError(f"{where}: sets name={raw['name']!r}; the name is the file stem")
     resolved = resolve_section_types(section_types)
     schema = _schema_types(resolved)
     raw = _apply_overrides(raw, overrides or {}, schema)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from collections.abc import Collection
 from collections.abc import Mapping
 from typing import Any
 
@@ -13,6 +14,7 @@ from jax.sharding import Mesh
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ftp1_jax.models import lora as _lora
 from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import optimizer as _optimizer
 from ftp1_jax.training import paths as _paths
@@ -36,11 +38,39 @@ def abstract_params(factory: ModelFactory, seed: int) -> tuple[Any, dict[str, An
     return graphdef, params
 
 
-def trainable_mask(params: Mapping[str, Any], freeze: tuple[str, ...]) -> dict[str, Any]:
-    """Nested bools: False for parameters matched by a freeze pattern (each pattern must match something)."""
-    patterns = _paths.compile_patterns(freeze, "init.freeze")
-    _paths.check_patterns_used(_paths.flatten(params), patterns, "init.freeze")
-    return _paths.map_with_path(lambda p, _: not _paths.matches_any(p, patterns), params)
+def trainable_mask(
+    params: Mapping[str, Any],
+    freeze: tuple[str, ...],
+    trainable: tuple[str, ...] = (),
+    adapters: Collection[str] = (),
+) -> dict[str, Any]:
+    """Nested bools over `params`: which parameters train (each pattern must match something).
+
+    With `adapters` (slash paths of LoRA factors) or `trainable` patterns, only those train; otherwise all do.
+    `freeze` patterns then take parameters out of that set."""
+    flat = _paths.flatten(params)
+    frozen = _paths.compile_patterns(freeze, "init.freeze")
+    _paths.check_patterns_used(flat, frozen, "init.freeze")
+    wanted = _paths.compile_patterns(trainable, "init.trainable")
+    _paths.check_patterns_used(flat, wanted, "init.trainable")
+    unknown = sorted(set(adapters) - set(flat))
+    if unknown:
+        raise ValueError(f"LoRA adapter paths {unknown[:4]} are not parameters of the model")
+    adapters = set(adapters)
+    selective = bool(adapters or wanted)
+
+    def train(path: str, _: Any) -> bool:
+        chosen = not selective or path in adapters or _paths.matches_any(path, wanted)
+        return chosen and not _paths.matches_any(path, frozen)
+
+    return _paths.map_with_path(train, params)
+
+
+def store_frozen(params: dict[str, Any], trainable: Mapping[str, Any], dtype: Any) -> dict[str, Any]:
+    """Frozen leaves cast to their storage dtype (`sharding.frozen_dtype`); trainable leaves as they are."""
+    dtype = jnp.dtype(dtype)
+    flat, mask = _paths.flatten(params), _paths.flatten(trainable)
+    return _paths.unflatten({k: v if mask[k] else v.astype(dtype) for k, v in flat.items()})
 
 
 def create_state(
@@ -51,9 +81,13 @@ def create_state(
 ) -> tuple[_domain_step.StepSpec, _state.TrainState]:
     """Create the model's parameters directly in their at-rest sharding and the optimizer/EMA state.
     `loss_fn(model, rng, local_batch) -> scalar` is what each device differentiates."""
-    graphdef, abs_params, abs_rest = _split(nnx.eval_shape(lambda: factory(nnx.Rngs(config.seed))))
+    abstract = nnx.eval_shape(lambda: factory(nnx.Rngs(config.seed)))
+    graphdef, abs_params, abs_rest = _split(abstract)
     specs = _sharding.param_specs(abs_params, mesh, config.sharding)
-    trainable = trainable_mask(abs_params, config.init.freeze)
+    trainable = trainable_mask(
+        abs_params, config.init.freeze, config.init.trainable, _lora.adapter_paths(abstract)
+    )
+    frozen_dtype = _frozen_dtype(config.sharding.frozen_dtype)
     abs_trainable, _ = _state.split_trainable(abs_params, trainable)
     schedule = _optimizer.make_schedule(config.schedule, config.num_train_steps)
     decay = _optimizer.weight_decay_mask(abs_trainable, config.optimizer)
@@ -61,7 +95,7 @@ def create_state(
 
     def init_params():
         _, params, rest = _split(factory(nnx.Rngs(config.seed)))
-        return params, rest
+        return store_frozen(params, trainable, frozen_dtype), rest
 
     with jax.set_mesh(mesh):
         rest_sh = jax.tree.map(lambda _: NamedSharding(mesh, P()), abs_rest)
@@ -79,6 +113,12 @@ def create_state(
     )
     state = init_optimizer(spec, mesh, params, jax.random.key_data(jax.random.key(config.seed)))
     return spec, state
+
+
+def _frozen_dtype(name: str) -> Any:
+    if name not in ("float32", "bfloat16"):
+        raise ValueError(f"sharding.frozen_dtype must be 'float32' or 'bfloat16', found {name!r}")
+    return jnp.dtype(name)
 
 
 def init_optimizer(

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
+from ftp1_jax.models import lora as _lora
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
@@ -116,6 +117,15 @@ def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
     return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer, discrete_state=discrete)
 
 
+def _check_batch_fits_model(config: _config.TrainConfig, host_batch: dict[str, Any]) -> None:
+    """The first batch against the model's action layout, horizon and tactile encoders (project models only)."""
+    from ftp1_jax.models import batch as model_batch
+    from ftp1_jax.models.config import ModelConfig
+
+    if isinstance(config.model, ModelConfig):
+        model_batch.check_batch_fits_model(host_batch, config.model)
+
+
 def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
     sources = _weights.load_sources(config.init, config.model)
     if not sources:
@@ -143,10 +153,46 @@ def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], l
 
 
 def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
-    if state.ema is None:
-        return state.params
-    _, frozen = _state.split_trainable(state.params, spec.trainable)
-    return _state.join(state.ema, frozen)
+    """The exported parameters: EMA values where EMA is on, every leaf float32 (frozen leaves may be stored in
+    `sharding.frozen_dtype`)."""
+    tree = state.params
+    if state.ema is not None:
+        _, frozen = _state.split_trainable(state.params, spec.trainable)
+        tree = _state.join(state.ema, frozen)
+    return jax.tree.map(lambda x: x.astype(np.float32), tree)
+
+
+def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
+    """The model section's LoRA config when it has adapters, else None."""
+    lora = getattr(config.model, "lora", None)
+    return lora if isinstance(lora, _lora.LoRAConfig) and lora.active else None
+
+
+def _export_contents(
+    config: _config.TrainConfig, tree: dict[str, Any], assets: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(params, assets) of the export. A LoRA model is exported merged (`lora.merge_lora_params`): the base
+    model's tree, a config whose model has no adapters, and `lora_merged` naming what was folded in."""
+    lora = _model_lora(config)
+    if lora is None:
+        return tree, assets
+    merged = _lora.merge_lora_params(tree, lora)
+    cfg = dict(assets["config"])
+    cfg["model"] = _config.config_to_dict(config.model.without_lora())
+    lora_info = {**_config.config_to_dict(lora), "note": "adapters folded into the base weights at export"}
+    return merged, {**assets, "config": cfg, "lora_merged": lora_info}
+
+
+def _log_trainable(spec, params: dict[str, Any]) -> None:
+    trainable, frozen = _state.split_trainable(params, spec.trainable)
+    n_t, n_f = _lora.count_params(trainable), _lora.count_params(frozen)
+    log.info(
+        "trainable parameters: %s of %s (%.2f%%); frozen: %s",
+        f"{n_t:,}",
+        f"{n_t + n_f:,}",
+        100 * n_t / max(n_t + n_f, 1),
+        f"{n_f:,}",
+    )
 
 
 def main(
@@ -194,6 +240,7 @@ def main(
         state = _load_initial_weights(config, spec, state, mesh)
     start = int(state.step)
     total = config.num_train_steps
+    _log_trainable(spec, state.params)
     log.info(
         "params: %.1f%% of bytes unsharded", 100 * _sharding.unsharded_fraction(state.params, spec.specs)
     )
@@ -228,6 +275,8 @@ def main(
         for step in range(start, total):
             host_batch = next(data_it)
             _data.check_batch(host_batch, layout, step)
+            if step == start:
+                _check_batch_fits_model(config, host_batch)
             data_state = data_it.get_state()
             numeric, host_only = _device_arrays(host_batch)
             if step == start and host_only:
@@ -254,9 +303,8 @@ def main(
                 ckpt.save(state, data_state, assets)
         ckpt.wait()
         if config.checkpoint.export_params:
-            path = _checkpoints.export_params(
-                run_dir / "export", _export_tree(spec, state), assets, int(state.step)
-            )
+            params, export_assets = _export_contents(config, _export_tree(spec, state), assets)
+            path = _checkpoints.export_params(run_dir / "export", params, export_assets, int(state.step))
             log.info("params export: %s", path)
     finally:
         logger.close()

@@ -2,9 +2,11 @@
 
 Sources, applied in this order (later ones win): `init.pi05_checkpoint`, `init.t3_checkpoint` (through the
 converters named in `WEIGHT_LOADERS`, each `load_params(path: str) -> nested dict of numpy arrays` keyed like
-this project's model), then `init.ftp1_checkpoint` (a params export written by this trainer).
+this project's model), then `init.ftp1_checkpoint` (a params export written by this trainer, or a released FTP-1
+checkpoint converted by `scripts/convert_weights.py ftp1`).
 Rules: a loaded key the model lacks is reported; a model parameter no source provides is an error unless it
-matches `init.allow_missing`; `init.reinit` parameters keep their fresh init; shapes must agree exactly.
+matches `init.allow_missing` or is a LoRA factor (those always start fresh); `init.reinit` parameters keep their
+fresh init; shapes must agree exactly.
 """
 
 from __future__ import annotations
@@ -12,11 +14,14 @@ from __future__ import annotations
 import importlib
 import inspect
 import logging
+import pathlib
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from ftp1_jax.models import lora as _lora
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import paths as _paths
 from ftp1_jax.training.config import InitConfig
@@ -30,9 +35,23 @@ WEIGHT_LOADERS: dict[str, str] = {
 }
 
 
+def load_ftp1_params(path: str) -> dict[str, Any]:
+    """`init.ftp1_checkpoint`: a params export of this trainer (`<run>/export`, with export.json) or a converted
+    release (`scripts/convert_weights.py ftp1 SRC DST` writes DST/params and DST/assets/model_config.json)."""
+    root = pathlib.Path(path)
+    if (root / "export.json").is_file():
+        return _checkpoints.load_exported_params(root)[0]
+    if (root / "params").is_dir() and (root / "assets" / "model_config.json").is_file():
+        return params_io.load_params(root / "params")
+    raise FileNotFoundError(
+        f"init.ftp1_checkpoint={path}: expected a params export (<run_dir>/export with export.json) or a "
+        "converted checkpoint (params/ and assets/model_config.json, from scripts/convert_weights.py ftp1)"
+    )
+
+
 def _loader(field: str) -> Callable[[str], dict[str, Any]]:
     if field == "ftp1_checkpoint":
-        return lambda path: _checkpoints.load_exported_params(path)[0]
+        return load_ftp1_params
     spec = WEIGHT_LOADERS[field]
     module_name, _, attr = spec.partition(":")
     try:
@@ -71,8 +90,14 @@ def merge_pretrained(
             taken[path] = np.asarray(value, dtype=flat_fresh[path].dtype)
     fresh_paths = [p for p in flat_fresh if p not in taken]
     if loaded:
+        # LoRA factors start fresh (B = 0, so the adapted model is the loaded one); every other fresh
+        # parameter must be allowed.
         missing = [
-            p for p in fresh_paths if not _paths.matches_any(p, reinit) and not _paths.matches_any(p, allow)
+            p
+            for p in fresh_paths
+            if not _paths.matches_any(p, reinit)
+            and not _paths.matches_any(p, allow)
+            and not _lora.is_adapter_path(p)
         ]
         if missing:
             raise ValueError(

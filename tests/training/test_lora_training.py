@@ -1,0 +1,168 @@
+"""LoRA in the trainer: which parameters train (adapters + `init.trainable`), frozen ones stay bit-identical in
+their storage dtype, gradients reach every adapter, and the host-side batch check names wrong layouts."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+from jax.sharding import NamedSharding
+
+from ftp1_jax.models import lora
+from ftp1_jax.models.batch import ByteTokenizer
+from ftp1_jax.models.batch import check_batch_fits_model
+from ftp1_jax.models.batch import numeric_only
+from ftp1_jax.models.batch import tokenize_batch
+from ftp1_jax.models.config import TactileSensorConfig
+from ftp1_jax.models.config import get_model_config
+from ftp1_jax.training import config as _config
+from ftp1_jax.training import domain_step
+from ftp1_jax.training import init as train_init
+from ftp1_jax.training import paths
+from ftp1_jax.training import sharding
+
+MODEL = get_model_config("ftp1_debug").replace(
+    lora=lora.LoRAConfig(rank=4, experts=("vlm", "action")), max_token_len=8
+)
+TRAINABLE = ("^tactile/encoders/", "^llm/(.*_norm|final_norms/[^/]+)/scale$")
+
+
+def _batch(cfg, rows: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    b = {
+        "state": rng.standard_normal((rows, 1, 120)).astype(np.float32),
+        "actions": rng.standard_normal((rows, cfg.action_horizon, 120)).astype(np.float32),
+        "action_mask": np.ones((rows, cfg.action_horizon, 120), np.float32),
+        "prompt": np.array(["pick up the cube."] * rows),
+        "domain_id": np.zeros(rows, np.int32),
+    }
+    for cam in cfg.image_keys:
+        b[f"images/{cam}"] = rng.integers(0, 256, (rows, 40, 40, 3), dtype=np.uint8)
+        b[f"image_masks/{cam}"] = np.ones(rows, bool)
+    for i, s in enumerate(cfg.tactile_sensors):  # two areas each, distinct slots per sensor
+        b[f"tactile/{s.key}"] = rng.standard_normal((rows, 1, 2, *s.shape)).astype(np.float32)
+        b[f"tactile_area/{s.key}"] = np.tile(np.array([[2 * i, 2 * i + 1]], np.int32), (rows, 1))
+        b[f"tactile_present/{s.key}"] = np.ones(rows, bool)
+    return numeric_only(tokenize_batch(b, ByteTokenizer(cfg.vocab_size, cfg.token_len)))
+
+
+def test_trainable_mask_selects_adapters_and_patterns_and_freeze_wins():
+    params = {"enc": {"a": {"w": 0}, "b": {"w": 0}}, "llm": {"q": {"w": 0, "lora_a": 0, "lora_b": 0}}}
+    adapters = {"llm/q/lora_a", "llm/q/lora_b"}
+    flat = lambda m: {p for p, v in paths.flatten(m).items() if v}  # noqa: E731
+    assert flat(train_init.trainable_mask(params, ())) == {"enc/a/w", "enc/b/w", "llm/q/w", *adapters}
+    assert flat(train_init.trainable_mask(params, (), adapters=adapters)) == adapters
+    assert flat(train_init.trainable_mask(params, (), ("^enc/",), adapters)) == {
+        "enc/a/w",
+        "enc/b/w",
+        *adapters,
+    }
+    assert flat(train_init.trainable_mask(params, ("^enc/b/",), ("^enc/",), adapters)) == {
+        "enc/a/w",
+        *adapters,
+    }
+    assert flat(train_init.trainable_mask(params, (), ("^enc/a/",))) == {"enc/a/w"}  # patterns alone
+    with pytest.raises(ValueError, match=r"init.trainable: pattern '\^img/' matches no parameter"):
+        train_init.trainable_mask(params, (), ("^img/",), adapters)
+
+
+def _live_model(rngs):
+    """The LoRA model with its adaRMS gates opened (a fresh model's are zero, which would cut the action expert off
+    from attention, so no gradient could reach the VLM or the tactile branch; a released checkpoint's are not)."""
+    model = MODEL.create(rngs)
+    for path, node in nnx.iter_graph(model):
+        if isinstance(node, nnx.Linear) and "modulation" in path:
+            node.bias[...] = jax.numpy.full(node.bias.shape, 0.5)
+    return model
+
+
+@pytest.fixture(scope="module")
+def lora_step():
+    base = _config.get_config("ftp1_toy")
+    cfg = dataclasses.replace(
+        base,
+        model=MODEL,
+        init=dataclasses.replace(base.init, trainable=TRAINABLE),
+        sharding=dataclasses.replace(base.sharding, frozen_dtype="bfloat16"),
+        optimizer=dataclasses.replace(base.optimizer, weight_decay=0.0),
+    )
+    mesh = sharding.make_mesh(cfg.sharding, devices=jax.devices()[:1])
+    spec, state = train_init.create_state(_live_model, cfg, mesh)
+    host = _batch(MODEL)
+    batch_sh = NamedSharding(mesh, sharding.batch_spec())
+    batch = {k: jax.device_put(v, batch_sh) for k, v in host.items()}
+    before = {p: np.asarray(v) for p, v in paths.flatten(state.params).items()}
+    step = domain_step.jit_train_step(spec, mesh, state, batch)
+    state, metrics = step(state, batch)
+    after = {p: np.asarray(v) for p, v in paths.flatten(state.params).items()}
+    return spec, before, after, set(paths.flatten(state.opt_state["mu"])), metrics
+
+
+def test_only_adapters_and_trainable_patterns_train(lora_step):
+    spec, before, after, optimized, metrics = lora_step
+    trainable = {p for p, t in paths.flatten(spec.trainable).items() if t}
+    adapters = {p for p in before if lora.is_adapter_path(p)}
+    assert len(adapters) == 2 * 5 * 2  # vlm and action, 5 targets, A and B
+    patterns = {p for p in before if p.startswith("tactile/encoders/")}
+    patterns |= {p for p in before if p.startswith("llm/layers/") and p.endswith("_norm/scale")}
+    patterns |= {"llm/final_norms/vlm/scale", "llm/final_norms/tactile/scale"}
+    assert trainable == adapters | patterns
+    assert optimized == trainable  # the optimizer's wrt set: moments exist for these and nothing else
+    assert np.isfinite(float(metrics["loss"]))
+    for p in sorted(before):
+        if p in trainable:
+            assert after[p].dtype == np.float32, p
+        else:  # frozen: stored in bfloat16, bit-identical after the step
+            assert after[p].dtype == jax.numpy.bfloat16, p
+            np.testing.assert_array_equal(after[p], before[p], err_msg=p)
+
+
+def test_gradients_reach_every_adapter(lora_step):
+    """Adam's first step moves a parameter by about lr·sign(g): it moves exactly when its gradient is non-zero
+    (weight decay is off here)."""
+    _, before, after, optimized, _ = lora_step
+    for p in sorted(p for p in optimized if lora.is_adapter_path(p)):
+        if p.endswith("lora_b"):  # B = 0 at init, so B's gradient is (x·A)ᵀ·dy (non-zero) and A's is zero
+            # layer 0 of every expert reaches the loss through every weight (the VLM's last-layer outputs do not)
+            assert np.all(before[p] == 0) and float(np.abs(after[p][0]).min()) > 0, p
+        else:
+            np.testing.assert_array_equal(after[p], before[p], err_msg=p)
+    moved = [p for p in optimized if p.startswith("tactile/encoders/") and np.any(after[p] != before[p])]
+    assert len(moved) > 10, "the trainable tactile encoders did not move"
+
+
+def test_batch_check_names_layout_and_sensor_mismatches():
+    cfg = MODEL.without_lora()
+    good = _batch(cfg)
+    check_batch_fits_model(good, cfg)
+    with pytest.raises(
+        ValueError, match=r"wrong action layout: the data's actions are 120-D .* model.action_dim is 32"
+    ):
+        check_batch_fits_model(good, cfg.replace(action_dim=32))
+    with pytest.raises(ValueError, match=r"data.action_horizon.*predicts 8 \(model.action_horizon\)"):
+        check_batch_fits_model(good, cfg.replace(action_horizon=8))
+    taxel = cfg.tactile_sensors[1]
+    assert taxel.key == "TinyTaxel_matrix_4_4_3"
+    wrong = tuple(
+        TactileSensorConfig(s.sensor, s.type, (4, 4, 2)) if s is taxel else s for s in cfg.tactile_sensors
+    )
+    msg = (
+        r"sensor shape mismatch for TinyTaxel: the data has type 'matrix' with per-area shape \[4, 4, 3\] "
+        r"\(tokenizer key TinyTaxel_matrix_4_4_3\), model.tactile_sensors has type 'matrix' shape \[4, 4, 2\]; "
+        r'use \{ sensor = "TinyTaxel", type = "matrix", shape = \[4, 4, 3\] \}'
+    )
+    with pytest.raises(ValueError, match=msg):
+        check_batch_fits_model(good, cfg.replace(tactile_sensors=wrong))
+    fewer = cfg.replace(tactile_sensors=cfg.tactile_sensors[:1])
+    with pytest.raises(ValueError, match=r"the data has sensor WristFT6 \(state, per-area shape \[6\]"):
+        check_batch_fits_model(good, fewer)
+    extra = cfg.replace(
+        tactile_sensors=(*cfg.tactile_sensors, TactileSensorConfig("DIGIT", "image", (16, 16, 3)))
+    )
+    with pytest.raises(
+        ValueError, match=r"lists DIGIT \(image, shape \[16, 16, 3\].*no domain of the data has it"
+    ):
+        check_batch_fits_model(good, extra)
