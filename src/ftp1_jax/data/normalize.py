@@ -442,7 +442,10 @@ def load_domain_stats(
     ind_name, share_name = stats_file_names(mode, norm_time_dim, norm_type)
     ind = stats_dir / norm_domain / ind_name
     if not ind.is_file():
-        raise DataError(f"missing norm stats for domain {norm_domain!r}: {ind}")
+        raise DataError(
+            f"missing norm stats for domain {norm_domain!r}: {ind} does not exist; compute them with "
+            f"`python scripts/compute_norm_stats.py --config=<your config>` (it writes {stats_dir}/<domain>/)"
+        )
     out = [NormStats.load(ind)]
     share = stats_dir / share_name
     out.append(NormStats.load(share) if share.is_file() else NormStats.empty(norm_type, norm_time_dim))

@@ -29,6 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from ftp1_jax.shared import params_io
@@ -158,14 +159,15 @@ def adapter_output(target: str, x: jax.Array, a: jax.Array, b: jax.Array, scalin
 
 
 def delta_weight(target: str, a: jax.Array, b: jax.Array, scaling: float) -> jax.Array:
-    """``scaling·A·B`` in the base weight's layout, float32; leading axes (the layer axis L) are kept."""
+    """``scaling·A·B`` in the base weight's layout, float32; leading axes (the layer axis L) are kept.
+
+    numpy factors give a numpy result (no JAX dispatch, for host-side merges); jax arrays a jax one (traceable)."""
     f = FACTORISATIONS[target]
-    prod = jnp.einsum(
-        f"...{f.a},...{f.b}->...{f.w}",
-        a.astype(jnp.float32),
-        b.astype(jnp.float32),
-        precision=jax.lax.Precision.HIGHEST,
-    )
+    eqn = f"...{f.a},...{f.b}->...{f.w}"
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+        prod = np.einsum(eqn, a.astype(np.float64), b.astype(np.float64)) * scaling
+        return prod.astype(np.float32)
+    prod = jnp.einsum(eqn, a.astype(jnp.float32), b.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST)
     return prod * jnp.float32(scaling)
 
 
@@ -193,7 +195,8 @@ def is_adapter_path(path: str | tuple[str, ...]) -> bool:
 def merge_lora_params(params: Mapping[str, Any], cfg: LoRAConfig) -> dict[str, Any]:
     """Fold every adapter into its base weight: ``W + (alpha/rank)·A·B`` in float32; the adapters are dropped.
 
-    params: the nested parameter dict of an adapted model (numpy or jax leaves). Returns the nested dict of the base
+    params: the nested parameter dict of an adapted model: numpy leaves (merged on the host, in float64 then
+    rounded) or jax arrays (traceable: jit the call, one program instead of one dispatch per op). Returns the nested dict of the base
     model (every merged weight float32, other leaves unchanged). A factor without its partner or its base weight
     is an error naming the path."""
     flat = params_io.flatten(dict(params))
@@ -213,8 +216,12 @@ def merge_lora_params(params: Mapping[str, Any], cfg: LoRAConfig) -> dict[str, A
             )
         if base not in out:
             raise ValueError(f"LoRA adapter without a base weight: no parameter {where}")
-        delta = delta_weight(f["target"], jnp.asarray(f["lora_a"]), jnp.asarray(f["lora_b"]), cfg.scaling)
-        w = jnp.asarray(out[base], jnp.float32)
+        delta = delta_weight(f["target"], f["lora_a"], f["lora_b"], cfg.scaling)
+        w = (
+            out[base].astype(np.float32)
+            if isinstance(out[base], np.ndarray)
+            else out[base].astype(jnp.float32)
+        )
         if delta.shape != w.shape:
             raise ValueError(f"LoRA adapter of {where}: A·B has shape {delta.shape}, the weight {w.shape}")
         out[base] = w + delta

@@ -32,6 +32,16 @@ from jax.experimental import multihost_utils
 from ftp1_jax.training import state as _state
 from ftp1_jax.training.config import CheckpointConfig
 
+# Orbax saves a replicated array "replica-parallel": one slice per replica, each cut by an eager slice op that
+# compiles once per shape. For the small arrays of toy models on 8 simulated CPU devices that is thousands of
+# compiles on the first save (minutes on 2 cores); below this slice size one replica writes the array whole.
+MIN_SLICE_BYTES_FOR_REPLICA_PARALLEL = 16 * 2**20
+ocp.type_handlers.register_type_handler(
+    jax.Array,
+    ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=MIN_SLICE_BYTES_FOR_REPLICA_PARALLEL),
+    override=True,
+)
+
 
 def _abstract(tree: Any) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)

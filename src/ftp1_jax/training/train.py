@@ -153,13 +153,11 @@ def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], l
 
 
 def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
-    """The exported parameters: EMA values where EMA is on, every leaf float32 (frozen leaves may be stored in
-    `sharding.frozen_dtype`)."""
-    tree = state.params
-    if state.ema is not None:
-        _, frozen = _state.split_trainable(state.params, spec.trainable)
-        tree = _state.join(state.ema, frozen)
-    return jax.tree.map(lambda x: x.astype(np.float32), tree)
+    """The exported parameters: EMA values where EMA is on; as stored (see `_export_contents` for the cast)."""
+    if state.ema is None:
+        return state.params
+    _, frozen = _state.split_trainable(state.params, spec.trainable)
+    return _state.join(state.ema, frozen)
 
 
 def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
@@ -171,12 +169,18 @@ def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
 def _export_contents(
     config: _config.TrainConfig, tree: dict[str, Any], assets: dict[str, Any]
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(params, assets) of the export. A LoRA model is exported merged (`lora.merge_lora_params`): the base
-    model's tree, a config whose model has no adapters, and `lora_merged` naming what was folded in."""
+    """(params, assets) of the export, every parameter float32. A LoRA model is exported merged
+    (`lora.merge_lora_params`): the base model's tree, a config whose model has no adapters, and `lora_merged`
+    naming what was folded in."""
     lora = _model_lora(config)
+
+    def to_export(t: dict[str, Any]) -> dict[str, Any]:  # float32 (frozen leaves may be stored in bfloat16)
+        t = jax.tree.map(lambda x: x.astype(np.float32), t)
+        return t if lora is None else _lora.merge_lora_params(t, lora)
+
+    merged = jax.jit(to_export)(tree)  # one program, not one dispatch per leaf
     if lora is None:
-        return tree, assets
-    merged = _lora.merge_lora_params(tree, lora)
+        return merged, assets
     cfg = dict(assets["config"])
     cfg["model"] = _config.config_to_dict(config.model.without_lora())
     lora_info = {**_config.config_to_dict(lora), "note": "adapters folded into the base weights at export"}
@@ -230,9 +234,18 @@ def main(
     config_dict = _config.config_to_dict(config)
     assets = {"config": config_dict, "norm_stats": norm_stats}
 
-    spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
     ckpt = _checkpoints.Checkpointer(run_dir / "checkpoints", config.checkpoint)
-    if config.resume and ckpt.latest_step() is not None:
+    resuming = config.resume and ckpt.latest_step() is not None
+    first_batch = None
+    if not resuming:  # check the data against the model before anything is compiled
+        try:
+            first_batch = next(data_it)
+            _check_batch_fits_model(config, first_batch)
+        except Exception:
+            ckpt.close()
+            raise
+    spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
+    if resuming:
         state, data_state, _ = ckpt.restore(state)
         data_it.set_state(data_state)
         log.info("resumed %s at step %d", run_dir, int(state.step))
@@ -273,9 +286,9 @@ def main(
 
     try:
         for step in range(start, total):
-            host_batch = next(data_it)
+            host_batch, first_batch = (next(data_it), None) if first_batch is None else (first_batch, None)
             _data.check_batch(host_batch, layout, step)
-            if step == start:
+            if step == start and resuming:
                 _check_batch_fits_model(config, host_batch)
             data_state = data_it.get_state()
             numeric, host_only = _device_arrays(host_batch)
