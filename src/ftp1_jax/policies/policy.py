@@ -18,7 +18,8 @@ Checkpoint layouts read (``resolve_checkpoint``):
   normalization/<domain>/independent_norm_stats_*.json, normalization/share_norm_stats_*.json,
   train_config.json, tactile_input_config_file.json}``;
 - a training params export ``<run>/export/{params, assets/config.json, assets/norm_stats.json, export.json}``;
-- a training step ``<run>/checkpoints/<step>/{params, ema, assets}`` (EMA values replace the trained params);
+- a training step ``<run>/checkpoints/<step>/{params, ema, assets}`` (EMA values replace the trained params; LoRA
+  adapters are merged into the base weights);
 - a run directory ``<run>/`` (its export, else its newest step).
 """
 
