@@ -32,6 +32,10 @@ from ftp1_jax.shared import params_io
 from ftp1_jax.sim import api as sim_api
 from ftp1_jax.sim import rollout
 
+# About 70 s with a warm compilation cache on 2 shared cores, about 3 min cold (most of it compiling the trainer's
+# init and step for 8 simulated devices), so it is marked slow.
+pytestmark = pytest.mark.slow
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 SENSOR = "SimTaxel12x32"
 TASK = "lift_can"
@@ -155,7 +159,9 @@ def walkthrough(shared_reference, tmp_path_factory):
     run = tmp / "run"
     train = _script("train")
     assert train.run([f"--config={config}", f"--checkpoint_dir={run}"]) == 0
-    return {"tmp": tmp, "config": config, "converted": converted, "run": run, "train": train}
+    # 5. the simulator's hook (what scripts/eval_sim.py --checkpoint uses) builds the policy from the export
+    policy = sim_api.load_checkpoint_policy(run / "export", TASK, SENSOR)
+    return {"config": config, "converted": converted, "run": run, "train": train, "policy": policy}
 
 
 def test_the_config_is_the_release_geometry_with_lora(walkthrough):
@@ -208,15 +214,15 @@ def test_export_is_merged_and_acts_like_the_lora_step(walkthrough):
     assert float(np.abs(b).max()) > 0  # the adapters trained
     noise = np.random.default_rng(1).normal(size=(8, 120)).astype(np.float32)
     obs = _sim_obs()
-    from_export = create_trained_policy(export, domain=DOMAIN, robot="sim").infer(obs, noise=noise)["actions"]
+    from_export = walkthrough["policy"].infer(obs, noise=noise)["actions"]
     from_step = create_trained_policy(step, domain=DOMAIN, robot="sim").infer(obs, noise=noise)["actions"]
     np.testing.assert_allclose(from_step, from_export, rtol=1e-5, atol=1e-5)
 
 
 def test_sim_hook_serve_and_client(walkthrough):
     export = walkthrough["run"] / "export"
-    # 5. the simulator's hook (what scripts/eval_sim.py --checkpoint uses) accepts the export
-    policy = sim_api.load_checkpoint_policy(export, TASK, SENSOR)
+    policy = walkthrough["policy"]  # 5. from sim.api.load_checkpoint_policy
+    assert policy.metadata["robot"] == "sim" and policy.metadata["domain"] == DOMAIN
     assert policy.tactile_sensors == [SENSOR] and policy.action_dim == 120
     obs = _sim_obs(seed=2)
     noise = np.random.default_rng(3).normal(size=(8, 120)).astype(np.float32)
