@@ -164,9 +164,9 @@ def delta_weight(target: str, a: jax.Array, b: jax.Array, scaling: float) -> jax
     numpy factors give a numpy result (no JAX dispatch, for host-side merges); jax arrays a jax one (traceable)."""
     f = FACTORISATIONS[target]
     eqn = f"...{f.a},...{f.b}->...{f.w}"
-    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
-        prod = np.einsum(eqn, a.astype(np.float64), b.astype(np.float64)) * scaling
-        return prod.astype(np.float32)
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):  # a BLAS contraction over the rank axis
+        prod = np.einsum(eqn, a.astype(np.float32), b.astype(np.float32), optimize=True)
+        return prod * np.float32(scaling)
     prod = jnp.einsum(eqn, a.astype(jnp.float32), b.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST)
     return prod * jnp.float32(scaling)
 
@@ -195,8 +195,8 @@ def is_adapter_path(path: str | tuple[str, ...]) -> bool:
 def merge_lora_params(params: Mapping[str, Any], cfg: LoRAConfig) -> dict[str, Any]:
     """Fold every adapter into its base weight: ``W + (alpha/rank)·A·B`` in float32; the adapters are dropped.
 
-    params: the nested parameter dict of an adapted model: numpy leaves (merged on the host, in float64 then
-    rounded) or jax arrays (traceable: jit the call, one program instead of one dispatch per op). Returns the nested dict of the base
+    params: the nested parameter dict of an adapted model: numpy leaves (merged on the host) or jax arrays
+    (traceable: jit the call, one program instead of one dispatch per op). Returns the nested dict of the base
     model (every merged weight float32, other leaves unchanged). A factor without its partner or its base weight
     is an error naming the path."""
     flat = params_io.flatten(dict(params))

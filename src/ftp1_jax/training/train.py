@@ -178,7 +178,13 @@ def _export_contents(
         t = jax.tree.map(lambda x: x.astype(np.float32), t)
         return t if lora is None else _lora.merge_lora_params(t, lora)
 
-    merged = jax.jit(to_export)(tree)  # one program, not one dispatch per leaf
+    if lora is None and all(x.dtype == np.float32 for x in jax.tree.leaves(tree)):
+        return tree, assets  # nothing to cast or merge
+    if all(x.is_fully_addressable for x in jax.tree.leaves(tree)):
+        # On the host: no second float32 copy of the model on the device, no per-leaf compiles.
+        merged = to_export(jax.device_get(tree))
+    else:  # parameters spread over hosts: one jitted program
+        merged = jax.jit(to_export)(tree)
     if lora is None:
         return merged, assets
     cfg = dict(assets["config"])
@@ -235,22 +241,22 @@ def main(
     assets = {"config": config_dict, "norm_stats": norm_stats}
 
     ckpt = _checkpoints.Checkpointer(run_dir / "checkpoints", config.checkpoint)
-    resuming = config.resume and ckpt.latest_step() is not None
-    first_batch = None
-    if not resuming:  # check the data against the model before anything is compiled
-        try:
+    try:
+        resuming = config.resume and ckpt.latest_step() is not None
+        first_batch = None
+        if not resuming:  # check the data against the model before anything is compiled
             first_batch = next(data_it)
             _check_batch_fits_model(config, first_batch)
-        except Exception:
-            ckpt.close()
-            raise
-    spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
-    if resuming:
-        state, data_state, _ = ckpt.restore(state)
-        data_it.set_state(data_state)
-        log.info("resumed %s at step %d", run_dir, int(state.step))
-    else:
-        state = _load_initial_weights(config, spec, state, mesh)
+        spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
+        if resuming:
+            state, data_state, _ = ckpt.restore(state)
+            data_it.set_state(data_state)
+            log.info("resumed %s at step %d", run_dir, int(state.step))
+        else:
+            state = _load_initial_weights(config, spec, state, mesh)
+    except BaseException:
+        ckpt.close()
+        raise
     start = int(state.step)
     total = config.num_train_steps
     _log_trainable(spec, state.params)
