@@ -14,6 +14,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.models import lora as _lora
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
@@ -117,6 +118,15 @@ def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
     return lambda layout: model_batch.TokenizingIterator(make(layout), tokenizer, discrete_state=discrete)
 
 
+def _check_batch_fits_model(config: _config.TrainConfig, host_batch: dict[str, Any]) -> None:
+    """The first batch against the model's action layout, horizon and tactile encoders (project models only)."""
+    from ftp1_jax.models import batch as model_batch
+    from ftp1_jax.models.config import ModelConfig
+
+    if isinstance(config.model, ModelConfig):
+        model_batch.check_batch_fits_model(host_batch, config.model)
+
+
 def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
     sources = _weights.load_sources(config.init, config.model)
     if not sources:
@@ -144,6 +154,7 @@ def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], l
 
 
 def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
+    """The exported parameters: EMA values where EMA is on; as stored (see `_export_contents` for the cast)."""
     if state.ema is None:
         return state.params
     _, frozen = _state.split_trainable(state.params, spec.trainable)
@@ -158,6 +169,49 @@ def _make_evaluator(config: _config.TrainConfig, names, run_dir: pathlib.Path):
 
     domains = list(names or ()) or [d.name for d in getattr(config.data, "domains", ())]
     return SimEvaluator(config, domains, run_dir)
+def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
+    """The model section's LoRA config when it has adapters, else None."""
+    lora = getattr(config.model, "lora", None)
+    return lora if isinstance(lora, _lora.LoRAConfig) and lora.active else None
+
+
+def _export_contents(
+    config: _config.TrainConfig, tree: dict[str, Any], assets: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(params, assets) of the export, every parameter float32. A LoRA model is exported merged
+    (`lora.merge_lora_params`): the base model's tree, a config whose model has no adapters, and `lora_merged`
+    naming what was folded in."""
+    lora = _model_lora(config)
+
+    def to_export(t: dict[str, Any]) -> dict[str, Any]:  # float32 (frozen leaves may be stored in bfloat16)
+        t = jax.tree.map(lambda x: x.astype(np.float32), t)
+        return t if lora is None else _lora.merge_lora_params(t, lora)
+
+    if lora is None and all(x.dtype == np.float32 for x in jax.tree.leaves(tree)):
+        return tree, assets  # nothing to cast or merge
+    if all(x.is_fully_addressable for x in jax.tree.leaves(tree)):
+        # On the host: no second float32 copy of the model on the device, no per-leaf compiles.
+        merged = to_export(jax.device_get(tree))
+    else:  # parameters spread over hosts: one jitted program
+        merged = jax.jit(to_export)(tree)
+    if lora is None:
+        return merged, assets
+    cfg = dict(assets["config"])
+    cfg["model"] = _config.config_to_dict(config.model.without_lora())
+    lora_info = {**_config.config_to_dict(lora), "note": "adapters folded into the base weights at export"}
+    return merged, {**assets, "config": cfg, "lora_merged": lora_info}
+
+
+def _log_trainable(spec, params: dict[str, Any]) -> None:
+    trainable, frozen = _state.split_trainable(params, spec.trainable)
+    n_t, n_f = _lora.count_params(trainable), _lora.count_params(frozen)
+    log.info(
+        "trainable parameters: %s of %s (%.2f%%); frozen: %s",
+        f"{n_t:,}",
+        f"{n_t + n_f:,}",
+        100 * n_t / max(n_t + n_f, 1),
+        f"{n_f:,}",
+    )
 
 
 def main(
@@ -196,16 +250,26 @@ def main(
     config_dict = _config.config_to_dict(config)
     assets = {"config": config_dict, "norm_stats": norm_stats}
 
-    spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
     ckpt = _checkpoints.Checkpointer(run_dir / "checkpoints", config.checkpoint)
-    if config.resume and ckpt.latest_step() is not None:
-        state, data_state, _ = ckpt.restore(state)
-        data_it.set_state(data_state)
-        log.info("resumed %s at step %d", run_dir, int(state.step))
-    else:
-        state = _load_initial_weights(config, spec, state, mesh)
+    try:
+        resuming = config.resume and ckpt.latest_step() is not None
+        first_batch = None
+        if not resuming:  # check the data against the model before anything is compiled
+            first_batch = next(data_it)
+            _check_batch_fits_model(config, first_batch)
+        spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
+        if resuming:
+            state, data_state, _ = ckpt.restore(state)
+            data_it.set_state(data_state)
+            log.info("resumed %s at step %d", run_dir, int(state.step))
+        else:
+            state = _load_initial_weights(config, spec, state, mesh)
+    except BaseException:
+        ckpt.close()
+        raise
     start = int(state.step)
     total = config.num_train_steps
+    _log_trainable(spec, state.params)
     log.info(
         "params: %.1f%% of bytes unsharded", 100 * _sharding.unsharded_fraction(state.params, spec.specs)
     )
@@ -243,7 +307,7 @@ def main(
         for step in range(start, total):
             ckpt.check()  # a failed asynchronous save stops the run here, not at the next save
             try:
-                host_batch = next(data_it)
+                host_batch, first_batch = (next(data_it), None) if first_batch is None else (first_batch, None)
                 _data.check_batch(host_batch, layout, step)
                 _data.check_finite(host_batch, layout, step, names)
             except DataError as err:
@@ -255,6 +319,8 @@ def main(
                 raise DataError(
                     f"bad data at train step {step}: {err}. Stopped before training on it{hint}. {last_good()}"
                 ) from err
+            if step == start and resuming:
+                _check_batch_fits_model(config, host_batch)
             data_state = data_it.get_state()
             numeric, host_only = _device_arrays(host_batch)
             if step == start and host_only:
@@ -283,12 +349,12 @@ def main(
             if save:
                 ckpt.save(state, data_state, assets)
             if evaluator is not None and (done % config.eval.every == 0 or done == total):
-                evals.append(logger.log_eval(done, evaluator(done, _export_tree(spec, state), assets)))
+                params, export_assets = _export_contents(config, _export_tree(spec, state), assets)
+                evals.append(logger.log_eval(done, evaluator(done, params, export_assets)))
         ckpt.wait()
         if config.checkpoint.export_params:
-            path = _checkpoints.export_params(
-                run_dir / "export", _export_tree(spec, state), assets, int(state.step)
-            )
+            params, export_assets = _export_contents(config, _export_tree(spec, state), assets)
+            path = _checkpoints.export_params(run_dir / "export", params, export_assets, int(state.step))
             log.info("params export: %s", path)
     finally:
         logger.close()
