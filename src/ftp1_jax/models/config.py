@@ -17,8 +17,8 @@ from typing import Any
 
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
-from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.models.lora import LoRAConfig
+from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 

@@ -54,6 +54,8 @@ _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 class CheckpointSaveError(OSError):
     """A checkpoint could not be written; the message names the path, the bytes needed and the last good step."""
+
+
 # Orbax saves a replicated array "replica-parallel": one slice per replica, each cut by an eager slice op that
 # compiles once per shape. For the small arrays of toy models on 8 simulated CPU devices that is thousands of
 # compiles on the first save (minutes on 2 cores); below this slice size one replica writes the array whole.

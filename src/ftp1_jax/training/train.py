@@ -169,6 +169,8 @@ def _make_evaluator(config: _config.TrainConfig, names, run_dir: pathlib.Path):
 
     domains = list(names or ()) or [d.name for d in getattr(config.data, "domains", ())]
     return SimEvaluator(config, domains, run_dir)
+
+
 def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
     """The model section's LoRA config when it has adapters, else None."""
     lora = getattr(config.model, "lora", None)
@@ -307,7 +309,9 @@ def main(
         for step in range(start, total):
             ckpt.check()  # a failed asynchronous save stops the run here, not at the next save
             try:
-                host_batch, first_batch = (next(data_it), None) if first_batch is None else (first_batch, None)
+                host_batch, first_batch = (
+                    (next(data_it), None) if first_batch is None else (first_batch, None)
+                )
                 _data.check_batch(host_batch, layout, step)
                 _data.check_finite(host_batch, layout, step, names)
             except DataError as err:
