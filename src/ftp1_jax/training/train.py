@@ -70,18 +70,17 @@ def prepare_run_dir(config: _config.TrainConfig) -> pathlib.Path:
     """Create the run dir; refuse to touch an existing run unless --resume or --overwrite."""
     run_dir = config.run_dir
     ckpt_dir = run_dir / "checkpoints"
-    if ckpt_dir.exists() and any(ckpt_dir.iterdir()):
-        if config.overwrite:
-            for name in ("checkpoints", "tensorboard", "export", "metrics.jsonl"):
-                target = run_dir / name
-                if target.is_dir():
-                    shutil.rmtree(target)
-                elif target.exists():
-                    target.unlink()
-        elif not config.resume:
-            raise FileExistsError(
-                f"{run_dir} already holds a run; pass --resume to continue it or --overwrite to start over"
-            )
+    if ckpt_dir.exists() and any(ckpt_dir.iterdir()) and not (config.overwrite or config.resume):
+        raise FileExistsError(
+            f"{run_dir} already holds a run; pass --resume to continue it or --overwrite to start over"
+        )
+    if config.overwrite:  # also the logs of an earlier run that never reached a checkpoint
+        for name in ("checkpoints", "tensorboard", "export", "eval", "metrics.jsonl"):
+            target = run_dir / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
     run_dir.mkdir(parents=True, exist_ok=True)
     return run_dir
 
