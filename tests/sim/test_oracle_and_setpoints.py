@@ -184,7 +184,8 @@ def test_training_writes_the_learning_curve(demos, tmp_path):
         {
             "checkpoint_dir": str(tmp_path / "run"),
             "num_train_steps": "2",
-            "batch_size": "4",
+            "schedule.warmup_steps": "1",
+            "batch_size": "8",
             "eval.every": "1",
             "eval.episodes": "2",
             "eval.image_size": "32",
