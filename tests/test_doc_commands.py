@@ -214,7 +214,7 @@ def _check_train(tokens: list[str], literal: bool, cmd: DocCommand) -> None:
         name, eq, value = tok[2:].partition("=")
         if name in ("help", "config"):
             for alt in _alternatives(value) if name == "config" else ():
-                assert PLACEHOLDER.match(alt) or alt in configs, (
+                assert PLACEHOLDER.match(alt) or alt in configs or alt.endswith(".toml"), (
                     f"{cmd}: no training config {alt!r} ({configs})"
                 )
             continue

@@ -176,7 +176,10 @@ def test_the_config_is_the_release_geometry_with_lora(walkthrough):
         saved.action_expert,
         saved.tactile_expert,
     )
-    assert cfg.model.siglip == saved.siglip and cfg.model.t3 == saved.t3
+    def t3(t: dict) -> dict:  # the trunk keys default to the encoder's values
+        return {"trunk_num_heads": t["num_heads"], "trunk_mlp_dim": t["mlp_dim"], **t}
+
+    assert cfg.model.siglip == saved.siglip and t3(cfg.model.t3) == t3(saved.t3)
     assert (cfg.model.vocab_size, cfg.model.image_size, cfg.model.action_horizon) == (
         saved.vocab_size,
         saved.image_size,
