@@ -176,6 +176,7 @@ def test_the_config_is_the_release_geometry_with_lora(walkthrough):
         saved.action_expert,
         saved.tactile_expert,
     )
+
     def t3(t: dict) -> dict:  # the trunk keys default to the encoder's values
         return {"trunk_num_heads": t["num_heads"], "trunk_mlp_dim": t["mlp_dim"], **t}
 
