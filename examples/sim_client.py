@@ -35,7 +35,8 @@ class ServedPolicy:
     """A ``WebsocketClientPolicy`` behind the simulator's policy interface.
 
     ``needs_images`` (read by the simulator to decide whether to render cameras) comes from the server's
-    metadata key ``"needs_images"`` (default True). ``action_dim`` and ``tactile_sensors`` are taken from the
+    metadata key ``"needs_images"`` (default True), ``chunk_starts_at_present`` (whether the simulator drops
+    row 0 of each chunk) from ``"chunk_starts_at_present"`` (default False). ``action_dim`` and ``tactile_sensors`` are taken from the
     metadata when present, so ``ftp1_jax.sim.evaluate`` can check the policy fits the requested sensors.
     """
 
@@ -43,6 +44,8 @@ class ServedPolicy:
         self._client = client
         meta = client.metadata
         self.needs_images = bool(meta.get("needs_images", True)) if needs_images is None else needs_images
+        # an FTP-1 policy's row 0 is the present: the simulator drops it, as for the in-process Policy
+        self.chunk_starts_at_present = bool(meta.get("chunk_starts_at_present", False))
         self.action_dim = meta.get("action_dim")
         self.tactile_sensors = meta.get("tactile_sensors")
 

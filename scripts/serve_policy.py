@@ -37,8 +37,9 @@ API_KEY_ENV = "FTP1_POLICY_API_KEY"
 _POLICY_MODULE = "ftp1_jax.policies.policy"
 
 
-def load_trained_policy(checkpoint_dir: pathlib.Path, domain: str) -> BasePolicy:
-    """Build the trained policy: ``create_trained_policy(load_checkpoint_config(dir), dir, domain=domain)``.
+def load_trained_policy(checkpoint_dir: pathlib.Path, domain: str, robot: str | None = None) -> BasePolicy:
+    """Build the trained policy: ``create_trained_policy(load_checkpoint_config(dir), dir, domain=domain,
+    robot=robot)`` (``robot``: a layout name in ``configs/robots/``; None: the identity layout).
 
     Both functions come from ``ftp1_jax.policies.policy`` (imported lazily, so the built-in policies work
     without JAX or a model); the config is the one saved in the checkpoint's assets.
@@ -60,7 +61,7 @@ def load_trained_policy(checkpoint_dir: pathlib.Path, domain: str) -> BasePolicy
             f"serve_policy: {_POLICY_MODULE} lacks {', '.join(missing)} (needed for --checkpoint)"
         )
     config = module.load_checkpoint_config(checkpoint_dir)
-    return module.create_trained_policy(config, checkpoint_dir, domain=domain)
+    return module.create_trained_policy(config, checkpoint_dir, domain=domain, robot=robot)
 
 
 def build_policy(args: argparse.Namespace) -> BasePolicy:
@@ -70,7 +71,7 @@ def build_policy(args: argparse.Namespace) -> BasePolicy:
             raise SystemExit(
                 "serve_policy: --checkpoint DIR and --domain D are required (or pass --policy echo|random)"
             )
-        return load_trained_policy(args.checkpoint, args.domain)
+        return load_trained_policy(args.checkpoint, args.domain, args.robot)
     spec = builtin_input_spec(args.state_key, args.action_dim)
     common = {
         "state_key": args.state_key,
@@ -91,6 +92,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--checkpoint", type=pathlib.Path, help="trained checkpoint directory")
     parser.add_argument(
         "--domain", help="data domain (embodiment) whose norm stats and tactile config to use"
+    )
+    parser.add_argument(
+        "--robot",
+        default=None,
+        help="robot layout name in configs/robots/ (e.g. sim; default: the identity layout)",
     )
     parser.add_argument(
         "--host",

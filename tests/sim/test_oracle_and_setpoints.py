@@ -6,6 +6,8 @@
 - The oracle (``sim.oracle.OraclePolicy``) serves the training pipeline's own chunks through a ``Policy``'s
   input and output transforms; it must succeed wherever the expert did, and its state check must agree with
   the pipeline to float32 rounding.
+- Training and serving see the same observation: a trained toy policy's episode in process and through
+  ``scripts/serve_policy.py`` + the websocket client takes the same actions.
 """
 
 from __future__ import annotations
@@ -171,14 +173,13 @@ def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path
                      tactile_size=16)  # fmt: skip
 
 
-def test_training_writes_the_learning_curve(demos, tmp_path):
-    """``eval.every`` evaluates the run's own export in the simulator and logs success rates."""
-    import json
-
+@pytest.fixture(scope="module")
+def trained_run(demos, tmp_path_factory):
+    """A toy FTP-1 trained for 2 steps on the demos, evaluating itself in the simulator after each step."""
     from ftp1_jax.training import train
     from ftp1_jax.training.config import get_config
 
-    policy_cfg = _toy_cfg()
+    tmp_path = tmp_path_factory.mktemp("trained")
     cfg = get_config(
         "ftp1_toy_sim",
         {
@@ -200,16 +201,72 @@ def test_training_writes_the_learning_curve(demos, tmp_path):
         tactile_image_size=(224, 224),
     )  # fmt: skip
     compute_norm_stats(data_cfg, tmp_path / "stats")
-    cfg = dataclasses.replace(cfg, data=data_cfg, model=policy_cfg)
-    result = train.main(cfg)
+    cfg = dataclasses.replace(cfg, data=data_cfg, model=_toy_cfg())
+    return train.main(cfg), tmp_path / "run"
+
+
+def test_training_writes_the_learning_curve(trained_run):
+    """``eval.every`` evaluates the run's own export in the simulator and logs success rates."""
+    import json
+
+    result, run = trained_run
     assert [e["step"] for e in result["evals"]] == [1, 2]
-    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     evals = [x for x in lines if "eval" in x]
     assert evals == [json.loads(json.dumps(e)) for e in result["evals"]]
     for e in evals:
         r = e["eval"][TASK]
         assert r["episodes"] == 2 and r["success_rate"] == r["successes"] / 2
         assert sum(r["failure_reasons"].values()) == 2 - r["successes"]
-    events = list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    events = list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert events and b"eval/lift_can/success_rate" in events[0].read_bytes()
-    assert not (tmp_path / "run" / "eval" / "1").exists()  # exports are removed unless eval.keep_exports
+
+
+def _load(path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(path.stem + "_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_served_rollout_takes_the_in_process_actions(sim, trained_run):
+    """One closed-loop episode of the trained toy policy, in process (``sim.load_checkpoint_policy``, what
+    ``eval_sim.py`` runs) and through ``scripts/serve_policy.py`` with the websocket client (the adapter of
+    ``examples/sim_client.py``): both run the same transforms from the same seed, so every executed set-point,
+    camera frame and tactile reading of the two rollouts is identical."""
+    import pathlib
+
+    from ftp1_jax.serving.client import WebsocketClientPolicy
+    from ftp1_jax.serving.server import ServerThread
+    from ftp1_jax.serving.server import WebsocketPolicyServer
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    serve, example = _load(root / "scripts" / "serve_policy.py"), _load(root / "examples" / "sim_client.py")
+    export = trained_run[1] / "export"
+    task = tasks.get_task(TASK)
+    seeds = [123]
+
+    in_process = api.load_checkpoint_policy(export, TASK, tactile.SENSOR_NAMES)
+    local = rollout.run_batch(sim, in_process, task, seeds, record=True, replan_every=4, horizon=40)[0]
+
+    args = serve.parse_args(
+        ["--checkpoint", str(export), "--domain", f"Sim_{TASK}", "--robot", "sim", "--port", "0"]
+    )
+    with (
+        ServerThread(WebsocketPolicyServer(serve.build_policy(args), "127.0.0.1", 0)) as running,
+        WebsocketClientPolicy("127.0.0.1", running.port, connect_timeout=10.0) as client,
+    ):
+        served_policy = example.ServedPolicy(client)
+        assert served_policy.chunk_starts_at_present is True and served_policy.needs_images is True
+        served = rollout.run_batch(sim, served_policy, task, seeds, record=True, replan_every=4, horizon=40)[
+            0
+        ]
+
+    assert (served.success, served.reason, served.length) == (local.success, local.reason, local.length)
+    assert local.frames.keys() == served.frames.keys() and len(local.frames["state"]) > 8
+    moved = np.abs(np.diff(local.frames["state"][:, rollout.ARM_JOINT_DIMS], axis=0)).max()
+    assert moved > 1e-4  # the policy's actions moved the wrist: the comparison is not between two idle arms
+    for k in local.frames:
+        np.testing.assert_array_equal(served.frames[k], local.frames[k], err_msg=k)

@@ -1,4 +1,4 @@
-"""Closed-loop tests on the MJX scene: one compiled env (all five sensors, 4 envs, toy image sizes) shared by
+"""Closed-loop tests on the sim scene (the CPU's backend, C MuJoCo; MJX in test_backends.py): one env (all five sensors, 4 envs, toy image sizes) shared by
 expert/random rollouts on every task, data generation into the FTP-1 zarr contract, blow-up handling and the
 CLI's error paths."""
 
@@ -226,6 +226,8 @@ def test_cameras_retrace_for_a_new_batch_size(sim):
     )
     ctrl = np.tile(np.r_[ep.qpos[list(sim.ids.wrist_qpos)], 0.045, 0.045], (B, 1)).astype(np.float32)
     data4, _, _ = sim.step(ov4, data4, ctrl, np.zeros((B, 6), np.float32), jax.random.PRNGKey(1))
+    if isinstance(data4, env_mod.MujocoBatch):  # the C backend's stacked kinematics (what cameras read)
+        data4 = data4.kin
     for b in (B, 2):
         ov, data = jax.tree_util.tree_map(lambda x, b=b: x[:b], (ov4, data4))
         cams = sim.render_cameras(ov, data)

@@ -506,6 +506,7 @@ class Policy:
             "image_keys": [name for name, _ in self._cameras],
             "model_image_keys": list(self.cfg.image_keys),
             "needs_images": self.needs_images,
+            "chunk_starts_at_present": self.chunk_starts_at_present,
             "tactile_sensors": self.tactile_sensors,
             "tactile_encoders": [s.key for s in self.cfg.tactile_sensors],
             "tactile_groups": groups,

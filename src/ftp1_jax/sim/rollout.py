@@ -247,12 +247,14 @@ def run_batch(
     for t in range(horizon):
         priv_np = jax.tree_util.tree_map(np.asarray, priv)
         sens_np = {k: np.asarray(v) for k, v in sens.items()}
-        cams = jax.tree_util.tree_map(np.asarray, sim.render_cameras(ov, data)) if needs_images else None
-        if frame_hook is not None:
-            frame_hook(t, cams, sens_np)
         states = [unified_state(wrist[i], float(opening[i])) for i in range(b)]
         active = [status[i] == "running" or (status[i] == "success" and tail[i] > 0) for i in range(b)]
         asking = [i for i in range(b) if active[i] and not queues[i]]
+        # cameras only on the steps that use them: a query, a recorded frame or a video frame
+        render = needs_images and (bool(asking) or record or frame_hook is not None)
+        cams = jax.tree_util.tree_map(np.asarray, sim.render_cameras(ov, data)) if render else None
+        if frame_hook is not None:
+            frame_hook(t, cams, sens_np)
         if asking:
             chunks = _query(
                 policy,
