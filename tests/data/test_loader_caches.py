@@ -186,3 +186,38 @@ def test_chunk_paths_with_braces_in_the_folder_name(tmp_path):
     for key in reader.keys:
         assert reader._array(key)._name_fmt.format(0) == str(reader._array(key).chunk_file(0))
         assert len(reader.read_range(key, 0, 5)) == 5
+
+
+def test_cache_chunks_decodes_each_chunk_once_and_changes_no_value(tmp_path, monkeypatch):
+    """``DataConfig.cache_chunks``: a reader sized for every chunk decodes each once over two passes at random
+    order; the samples equal those of the default reader, and a bad value is refused."""
+    from ftp1_jax.data import zarr_io
+    from ftp1_jax.data.config import DataConfig
+
+    dom, stats = _domain(tmp_path, (16, 16))
+    decodes = []
+    real = zarr_io._ZarrArray._decode_general
+
+    def counting(self, raw):
+        decodes.append(self.path.name)
+        return real(self, raw)
+
+    monkeypatch.setattr(zarr_io._ZarrArray, "_decode_general", counting)
+    monkeypatch.setattr(zarr_io._ZarrArray, "_decode_blosc_into", lambda self, raw: None)
+    small = DomainSource(dom, SPEC, stats)
+    big = DomainSource(dom, SPEC, stats, cache_chunks=256)
+    order = np.random.default_rng(0).permutation(len(big))
+    decodes.clear()
+    for _ in range(2):
+        for i in order:
+            _assert_same(big[int(i)], small[int(i)])
+    n_big = sum(len(r._arrays[k]._cache) for r in big.readers for k in r._arrays)
+    # every chunk the big reader touched is still cached, so the second pass decoded nothing for it
+    assert n_big > 0 and all(len(a._cache) <= 256 for r in big.readers for a in r._arrays.values())
+    first_pass = len(decodes)
+    decodes.clear()
+    for i in order:
+        big[int(i)]
+    assert decodes == [] and first_pass > 0
+    with pytest.raises(ValueError, match=r"cache_chunks must be an int >= 1, found 0"):
+        DataConfig(cache_chunks=0)

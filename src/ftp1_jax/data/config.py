@@ -85,6 +85,9 @@ class DataConfig:
     seed: int = 42
     tactile_images_on_device: bool = True
     num_read_threads: int = 0
+    # decoded time-chunks kept per zarr array and reader (an LRU). The default suits streaming large data;
+    # a small dataset sampled at random (the sim quickstart) decodes each chunk once with a few hundred.
+    cache_chunks: int = 4
     prefetch: int = 2
     on_bad_sample: str = "raise"  # "raise": a DataError stops training; "skip": drop it, count it
 
@@ -99,6 +102,8 @@ class DataConfig:
             raise ValueError(
                 f"DataConfig.norm_mode must be 'all', 'joint' or 'none', found {self.norm_mode!r}"
             )
+        if not isinstance(self.cache_chunks, int) or self.cache_chunks < 1:
+            raise ValueError(f"DataConfig.cache_chunks must be an int >= 1, found {self.cache_chunks!r}")
         if self.on_bad_sample not in ("raise", "skip"):
             raise ValueError(
                 f"DataConfig.on_bad_sample must be 'raise' or 'skip', found {self.on_bad_sample!r}"

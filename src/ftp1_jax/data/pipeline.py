@@ -277,6 +277,7 @@ def make_sources(
             domain_id=i,
             load_images=load_images,
             tactile_images_on_device=data_config.tactile_images_on_device,
+            cache_chunks=data_config.cache_chunks,
         )
         for i, d in enumerate(domains)
     ]

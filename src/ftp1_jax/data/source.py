@@ -88,6 +88,7 @@ class DomainSource:
         episodes: Sequence[int] | None = None,
         load_images: bool = True,
         tactile_images_on_device: bool = False,
+        cache_chunks: int = 4,
     ):
         self.domain = domain
         self.tactile_images_on_device = tactile_images_on_device
@@ -96,7 +97,7 @@ class DomainSource:
         self.domain_id = domain_id
         self.load_images = load_images
         self.files = list_zarr_files(domain.path)
-        self.readers = [ZarrEpisodeReader(f) for f in self.files]
+        self.readers = [ZarrEpisodeReader(f, cache_chunks=cache_chunks) for f in self.files]
         rows = []  # (file, episode, step, counter)
         counter = 0
         keep_set = set(episodes) if episodes is not None else None
