@@ -24,9 +24,9 @@ import sys
 import time
 
 SENSOR = "SimGelSight,SimWristFT"
-EPISODES = 64  # expert demonstrations per task
+EPISODES = 200  # expert demonstrations per task
 CURVE_EPISODES = 20  # episodes per learning-curve point (fixed seeds)
-GEN_BATCH = 16  # environments per generation batch
+GEN_BATCH = 25  # environments per generation batch
 EVAL_BATCH = 50  # environments per evaluation batch
 
 
@@ -47,7 +47,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--curve-episodes", type=int, default=CURVE_EPISODES, help="episodes per learning-curve point"
     )
-    parser.add_argument("--image-size", type=int, default=64, help="simulated camera resolution")
+    parser.add_argument("--image-size", type=int, default=32, help="simulated camera resolution")
     parser.add_argument("--tactile-size", type=int, default=32, help="simulated gel-pad image resolution")
     return parser.parse_args(argv)
 
