@@ -8,12 +8,12 @@ import shutil
 import numpy as np
 import pytest
 from flax import nnx
+from flax.traverse_util import flatten_dict
 from safetensors.numpy import save_file
 
 from ftp1_jax.conversion import ftp1_tactile as F
 from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.t3 import ConversionError
-from ftp1_jax.conversion.t3 import flatten_pure
 from ftp1_jax.conversion.t3 import module_from_params
 from ftp1_jax.models.tactile import StateEncoder
 
@@ -205,7 +205,7 @@ def test_tokenizers_inside_model_safetensors_fallback(fixture, loaded, reference
 
 
 def _assert_same_tree(a, b):
-    fa, fb = flatten_pure(a), flatten_pure(b)
+    fa, fb = flatten_dict(a), flatten_dict(b)
     assert set(fa) == set(fb)
     for p in fa:
         np.testing.assert_array_equal(fa[p], fb[p], err_msg=str(p))
@@ -224,7 +224,7 @@ def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
         sensor, typ, *shape = key.split("_")
         specs.append(TactileSpec(sensor, typ, tuple(int(s) for s in shape)))
     config = TactileBankConfig(token_dim=512, specs=tuple(specs))
-    target = t3.flatten_pure(t3.abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
+    target = flatten_dict(t3.abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
     by_str = {t3.path_str(p): v for p, v in target.items()}
 
     def expected(rules):

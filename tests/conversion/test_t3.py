@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from flax import nnx
+from flax.traverse_util import flatten_dict
 
 from ftp1_jax.conversion import t3
 from ftp1_jax.conversion.torch_pickle import load_state_dict
@@ -122,8 +123,8 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
         "encoders": {"mini": t3.convert_t3_encoder(enc_sd, num_heads=4)},
         "trunk": t3.convert_t3_trunk(trunk_sd, num_heads=4),
     }
-    flat_back = t3.flatten_pure(back)
-    flat_exp = {tuple(str(k) for k in p): v for p, v in t3.flatten_pure(expected).items()}
+    flat_back = flatten_dict(back)
+    flat_exp = {tuple(str(k) for k in p): v for p, v in flatten_dict(expected).items()}
     assert set(flat_back) == set(flat_exp)
     for p, v in flat_exp.items():
         np.testing.assert_array_equal(np.asarray(flat_back[p]), v)
@@ -179,7 +180,7 @@ def test_full_size_t3_medium_key_set_is_exactly_covered(shared_reference):
         ("encoder", enc_geo, t3.t3_encoder_rules("", (), enc_geo.depth)),
         ("trunk", trunk_geo, t3.t3_trunk_rules("", (), trunk_geo.depth)),
     ):
-        target = t3.flatten_pure(t3.abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
+        target = flatten_dict(t3.abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
         by_str = {t3.path_str(p): v for p, v in target.items()}
         ours = {r.src: t3._source_shape(r.kind, tuple(by_str[t3.path_str(r.dst)].shape)) for r in rules}
         theirs = {e["key"]: tuple(e["shape"]) for e in listing[part]["keys"]}
@@ -195,8 +196,8 @@ def test_load_params_keyed_like_ftp1_model(fixture_dir, tmp_path):
     assert set(raw["tactile"]["shared_image_trunk"]) == {"blocks", "norm"}
     t3.main_convert(fixture_dir / "checkpoint", tmp_path / "conv")
     conv = t3.load_params(tmp_path / "conv")
-    fa = {tuple(map(str, p)): v for p, v in t3.flatten_pure(raw).items()}
-    fb = {tuple(map(str, p)): v for p, v in t3.flatten_pure(conv).items()}
+    fa = {tuple(map(str, p)): v for p, v in flatten_dict(raw).items()}
+    fb = {tuple(map(str, p)): v for p, v in flatten_dict(conv).items()}
     assert set(fa) == set(fb)
     for p in fa:
         np.testing.assert_array_equal(np.asarray(fb[p]), fa[p])

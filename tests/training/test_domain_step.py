@@ -14,11 +14,11 @@ from ftp1_train_toy import ToyDataConfig
 from ftp1_train_toy import ToyIterator
 from ftp1_train_toy import ToyModelConfig
 
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import init as _init
 from ftp1_jax.training import optimizer as _optimizer
-from ftp1_jax.training import paths as _paths
 from ftp1_jax.training import sharding as _sharding
 from ftp1_jax.training import state as _state
 
@@ -89,7 +89,7 @@ def stepped(request):
 
 
 def _close(a, b, rtol=2e-6, atol=1e-8):
-    for (path, x), y in zip(_paths.flatten(a).items(), _paths.flatten(b).values()):
+    for (path, x), y in zip(params_io.flatten(a, sep="/").items(), params_io.flatten(b, sep="/").values()):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol, err_msg=path)
 
 
@@ -124,14 +124,16 @@ def test_updated_params_and_moments_match_reference(stepped):
 
 def test_parameter_unused_everywhere_is_untouched(stepped):
     _, mesh, state0, _, _, _, new_state, _, _ = stepped
-    old_p = _paths.flatten(state0.params["tactile"]["encoders"]["unused_d"])
-    new_p = _paths.flatten(jax.tree.map(np.asarray, new_state.params["tactile"]["encoders"]["unused_d"]))
+    old_p = params_io.flatten(state0.params["tactile"]["encoders"]["unused_d"], sep="/")
+    new_p = params_io.flatten(
+        jax.tree.map(np.asarray, new_state.params["tactile"]["encoders"]["unused_d"]), sep="/"
+    )
     for key in old_p:
         assert old_p[key].tobytes() == new_p[key].tobytes(), key  # weight decay (1e-4) not applied either
     for moment in ("mu", "nu", "count"):
-        old = _paths.flatten(state0.opt_state[moment]["tactile"]["encoders"]["unused_d"])
-        new = _paths.flatten(
-            jax.tree.map(np.asarray, new_state.opt_state[moment]["tactile"]["encoders"]["unused_d"])
+        old = params_io.flatten(state0.opt_state[moment]["tactile"]["encoders"]["unused_d"], sep="/")
+        new = params_io.flatten(
+            jax.tree.map(np.asarray, new_state.opt_state[moment]["tactile"]["encoders"]["unused_d"]), sep="/"
         )
         for key in old:
             assert old[key].tobytes() == new[key].tobytes(), (moment, key)

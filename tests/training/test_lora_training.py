@@ -18,10 +18,10 @@ from ftp1_jax.models.batch import numeric_only
 from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step
 from ftp1_jax.training import init as train_init
-from ftp1_jax.training import paths
 from ftp1_jax.training import sharding
 
 MODEL = get_model_config("ftp1_debug").replace(
@@ -52,7 +52,7 @@ def _batch(cfg, rows: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
 def test_trainable_mask_selects_adapters_and_patterns_and_freeze_wins():
     params = {"enc": {"a": {"w": 0}, "b": {"w": 0}}, "llm": {"q": {"w": 0, "lora_a": 0, "lora_b": 0}}}
     adapters = {"llm/q/lora_a", "llm/q/lora_b"}
-    flat = lambda m: {p for p, v in paths.flatten(m).items() if v}  # noqa: E731
+    flat = lambda m: {p for p, v in params_io.flatten(m, sep="/").items() if v}  # noqa: E731
     assert flat(train_init.trainable_mask(params, ())) == {"enc/a/w", "enc/b/w", "llm/q/w", *adapters}
     assert flat(train_init.trainable_mask(params, (), adapters=adapters)) == adapters
     assert flat(train_init.trainable_mask(params, (), ("^enc/",), adapters)) == {
@@ -94,16 +94,16 @@ def lora_step():
     host = _batch(MODEL)
     batch_sh = NamedSharding(mesh, sharding.batch_spec())
     batch = {k: jax.device_put(v, batch_sh) for k, v in host.items()}
-    before = {p: np.asarray(v) for p, v in paths.flatten(state.params).items()}
+    before = {p: np.asarray(v) for p, v in params_io.flatten(state.params, sep="/").items()}
     step = domain_step.jit_train_step(spec, mesh, state, batch)
     state, metrics = step(state, batch)
-    after = {p: np.asarray(v) for p, v in paths.flatten(state.params).items()}
-    return spec, before, after, set(paths.flatten(state.opt_state["mu"])), metrics
+    after = {p: np.asarray(v) for p, v in params_io.flatten(state.params, sep="/").items()}
+    return spec, before, after, set(params_io.flatten(state.opt_state["mu"], sep="/")), metrics
 
 
 def test_only_adapters_and_trainable_patterns_train(lora_step):
     spec, before, after, optimized, metrics = lora_step
-    trainable = {p for p, t in paths.flatten(spec.trainable).items() if t}
+    trainable = {p for p, t in params_io.flatten(spec.trainable, sep="/").items() if t}
     adapters = {p for p in before if lora.is_adapter_path(p)}
     assert len(adapters) == 2 * 5 * 2  # vlm and action, 5 targets, A and B
     patterns = {p for p in before if p.startswith("tactile/encoders/")}

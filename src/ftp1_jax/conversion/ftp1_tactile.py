@@ -26,6 +26,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from flax import traverse_util
 
 from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.safetensors_io import read_safetensors_header
@@ -33,11 +34,9 @@ from ftp1_jax.conversion.t3 import Rule
 from ftp1_jax.conversion.t3 import abstract_params
 from ftp1_jax.conversion.t3 import block_depth
 from ftp1_jax.conversion.t3 import convert_by_rules
-from ftp1_jax.conversion.t3 import flatten_pure
 from ftp1_jax.conversion.t3 import module_from_params
 from ftp1_jax.conversion.t3 import t3_encoder_rules
 from ftp1_jax.conversion.t3 import t3_trunk_rules
-from ftp1_jax.conversion.t3 import unflatten_pure
 from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.models.tactile import StateEncoder
 from ftp1_jax.models.tactile import TactileBankConfig
@@ -132,8 +131,12 @@ def shared_trunk_rules(bank_config: TactileBankConfig, src_prefix: str) -> list[
 
 def _select(target: Mapping, *prefixes: tuple) -> dict:
     """The part of a pure-dict ``target`` whose paths start with one of ``prefixes``."""
-    return unflatten_pure(
-        {p: v for p, v in flatten_pure(target).items() if any(p[: len(q)] == q for q in prefixes)}
+    return traverse_util.unflatten_dict(
+        {
+            p: v
+            for p, v in traverse_util.flatten_dict(target).items()
+            if any(p[: len(q)] == q for q in prefixes)
+        }
     )
 
 
@@ -187,7 +190,7 @@ def convert_ftp1_tactile(
         """Convert one source into the ``sub_path`` roots of the target, recording the report."""
         sub_target = _select(target, *sub_paths)
         res = convert_by_rules(source, rules, sub_target, where=where, skip=skip)
-        flat.update(flatten_pure(res.params))
+        flat.update(traverse_util.flatten_dict(res.params))
         report.files.setdefault(where, {"used": [], "skipped": []})
         report.files[where]["used"] += res.used
         report.files[where]["skipped"] += res.skipped
@@ -266,7 +269,9 @@ def convert_ftp1_tactile(
                     where=f"{model_file} [{SHARED_PREFIX}*]",
                 )
                 used_model |= set(dup.used)
-                same = all(np.array_equal(v, flat[p]) for p, v in flatten_pure(dup.params).items())
+                same = all(
+                    np.array_equal(v, flat[p]) for p, v in traverse_util.flatten_dict(dup.params).items()
+                )
                 report.notes.append(
                     f"{SHARED_PREFIX}* in {model_file.name} superseded by hpt_tokenizer/{SHARED_FILE} "
                     f"({'identical' if same else 'DIFFERENT values; the tokenizer file wins'})"
@@ -303,12 +308,12 @@ def convert_ftp1_tactile(
         raise ConversionError(
             f"{model_file}: unexpected '{PREFIX}*' keys not mapped to the tactile bank: {unused}"
         )
-    missing = [p for p in flatten_pure(target) if p not in flat]
+    missing = [p for p in traverse_util.flatten_dict(target) if p not in flat]
     if missing:
         raise ConversionError(
             f"{ckpt_dir}: tactile bank leaves not filled: {['/'.join(map(str, p)) for p in missing]}"
         )
-    return unflatten_pure(flat), used_model, report
+    return traverse_util.unflatten_dict(flat), used_model, report
 
 
 # ---- config from a checkpoint ------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from typing import Literal
 import jax
 import numpy as np
 from flax import nnx
+from flax import traverse_util
 
 from ftp1_jax.conversion.torch_pickle import load_state_dict
 from ftp1_jax.conversion.tree_map import ConversionError
@@ -37,7 +38,6 @@ from ftp1_jax.conversion.tree_map import convert_tree
 from ftp1_jax.conversion.tree_map import path_str
 from ftp1_jax.models.vit import T3SensorEncoder
 from ftp1_jax.models.vit import T3Trunk
-from ftp1_jax.shared import params_io
 
 Kind = Literal["copy", "linear", "conv", "qkv", "qkv_bias", "attn_out"]
 STANDARD_HEADS = {192: 3, 384: 6, 768: 12, 1024: 16}
@@ -88,21 +88,7 @@ def _transform(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray
     return np.ascontiguousarray(y, dtype=np.float32)
 
 
-# ---- pure-dict helpers ------------------------------------------------------------------------------
-
-
-def flatten_pure(tree: Mapping, prefix: tuple = ()) -> dict[tuple, Any]:
-    """Nested dict -> {path tuple: leaf}, keeping key types (nnx list indices stay ints)."""
-    out: dict[tuple, Any] = {}
-    for k, v in tree.items():
-        if isinstance(v, Mapping):
-            out.update(flatten_pure(v, (*prefix, k)))
-        else:
-            out[(*prefix, k)] = v
-    return out
-
-
-unflatten_pure = params_io.unflatten  # {path tuple: leaf} -> nested dict
+# ---- building modules -----------------------------------------------------------------------------
 
 
 def abstract_params(make: Any) -> dict:
@@ -121,7 +107,7 @@ def module_from_params(make: Any, params: Mapping) -> Any:
     nnx.replace_by_pure_dict(state, jax.tree_util.tree_map(jax.numpy.asarray, dict(params)))
     leftover = [
         path_str(p)
-        for p, v in flatten_pure(nnx.to_pure_dict(state)).items()
+        for p, v in traverse_util.flatten_dict(nnx.to_pure_dict(state)).items()
         if isinstance(v, jax.ShapeDtypeStruct)
     ]
     if leftover:
@@ -153,7 +139,7 @@ def convert_by_rules(
     rows, the missing-key check (a rule's source key must exist) and the source-shape check per kind.
     """
     rules = list(rules)
-    flat_target = flatten_pure(target)
+    flat_target = traverse_util.flatten_dict(target)
     by_str = {path_str(p): p for p in flat_target}
     table: dict[str, Target] = {}
     for rule in rules:
@@ -182,7 +168,9 @@ def convert_by_rules(
         return None
 
     flat, report = convert_tree(dict(source), flat_target, decide, where=where)
-    return ConversionResult(unflatten_pure(flat), [r.src for r in rules], sorted(report.skipped))
+    return ConversionResult(
+        traverse_util.unflatten_dict(flat), [r.src for r in rules], sorted(report.skipped)
+    )
 
 
 def _checked_transform(rule: Rule, tshape: tuple[int, ...], dst_s: str, where: str):

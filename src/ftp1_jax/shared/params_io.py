@@ -1,4 +1,5 @@
-"""Parameter trees on disk: Orbax PyTree checkpoints of pure dicts, read back as numpy without a target tree.
+"""Parameter trees: the one flatten / unflatten of nested dicts by path, and parameter trees on disk (Orbax PyTree
+checkpoints of pure dicts, read back as numpy without a target tree).
 
 Our params checkpoint is ``<dir>/params/`` holding one item ``{"params": <pure dict>}`` (openpi's released layout,
 our tree), so ``load_params(dir / "params")`` and ``nnx.replace_by_pure_dict`` restore a model directly.
@@ -7,39 +8,34 @@ our tree), so ``load_params(dir / "params")`` and ``nnx.replace_by_pure_dict`` r
 from __future__ import annotations
 
 import pathlib
+from collections.abc import Mapping
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import traverse_util
 
 PathTuple = tuple[str, ...]
 
 
-def flatten(tree: dict) -> dict[PathTuple, Any]:
-    """Nested dict -> {(k1, k2, ...): leaf}. Keys are turned into strings."""
-    out: dict[PathTuple, Any] = {}
+def flatten(tree: Mapping[str, Any], *, sep: str | None = None) -> dict[Any, Any]:
+    """Nested dict -> {(k1, k2, ...): leaf}, or {"k1/k2": leaf} with ``sep="/"`` (``flax.traverse_util.flatten_dict``).
 
-    def rec(node, prefix):
-        if isinstance(node, dict):
-            for k, v in node.items():
-                rec(v, (*prefix, str(k)))
-        else:
-            out[prefix] = node
+    Keys are turned into strings first. This is the one reason for a helper over the bare library call: NNX pure
+    dicts key list entries by int (``blocks/0``), Orbax restores the same path as ``"0"``, and every comparison of
+    trees by path (checkpoints against models, masks against params) must see one spelling; ``flatten_dict`` keeps
+    the int, and with ``sep`` raises a TypeError on it. Empty dicts vanish, as in ``flatten_dict``.
+    """
+    flat = traverse_util.flatten_dict(dict(tree))
+    if sep is None:
+        return {tuple(str(k) for k in path): leaf for path, leaf in flat.items()}
+    return {sep.join(str(k) for k in path): leaf for path, leaf in flat.items()}
 
-    rec(tree, ())
-    return out
 
-
-def unflatten(flat: dict[PathTuple, Any]) -> dict:
-    """{(k1, k2, ...): leaf} -> nested dict."""
-    root: dict = {}
-    for path, leaf in flat.items():
-        node = root
-        for k in path[:-1]:
-            node = node.setdefault(k, {})
-        node[path[-1]] = leaf
-    return root
+def unflatten(flat: Mapping[Any, Any], *, sep: str | None = None) -> dict:
+    """{(k1, k2, ...): leaf} (or {"k1/k2": leaf} with ``sep``) -> nested dict (``traverse_util.unflatten_dict``)."""
+    return traverse_util.unflatten_dict(dict(flat), sep=sep)
 
 
 def read_orbax_tree(path: str | pathlib.Path) -> dict:

@@ -15,6 +15,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ftp1_jax.models import lora as _lora
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import optimizer as _optimizer
 from ftp1_jax.training import paths as _paths
@@ -29,7 +30,7 @@ def _split(model: nnx.Module) -> tuple[Any, dict[str, Any], Any]:
     """(graphdef, params as a nested dict with string keys, the other state). nnx.List indices become
     "0", "1", ... (nnx.merge maps them back), so params, specs and checkpoints share one tree structure."""
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    return graphdef, _paths.unflatten(_paths.flatten(nnx.to_pure_dict(params))), rest
+    return graphdef, params_io.unflatten(params_io.flatten(nnx.to_pure_dict(params), sep="/"), sep="/"), rest
 
 
 def abstract_params(factory: ModelFactory, seed: int) -> tuple[Any, dict[str, Any]]:
@@ -48,7 +49,7 @@ def trainable_mask(
 
     With `adapters` (slash paths of LoRA factors) or `trainable` patterns, only those train; otherwise all do.
     `freeze` patterns then take parameters out of that set."""
-    flat = _paths.flatten(params)
+    flat = params_io.flatten(params, sep="/")
     frozen = _paths.compile_patterns(freeze, "init.freeze")
     _paths.check_patterns_used(flat, frozen, "init.freeze")
     wanted = _paths.compile_patterns(trainable, "init.trainable")
@@ -69,8 +70,8 @@ def trainable_mask(
 def store_frozen(params: dict[str, Any], trainable: Mapping[str, Any], dtype: Any) -> dict[str, Any]:
     """Frozen leaves cast to their storage dtype (`sharding.frozen_dtype`); trainable leaves as they are."""
     dtype = jnp.dtype(dtype)
-    flat, mask = _paths.flatten(params), _paths.flatten(trainable)
-    return _paths.unflatten({k: v if mask[k] else v.astype(dtype) for k, v in flat.items()})
+    flat, mask = params_io.flatten(params, sep="/"), params_io.flatten(trainable, sep="/")
+    return params_io.unflatten({k: v if mask[k] else v.astype(dtype) for k, v in flat.items()}, sep="/")
 
 
 def create_state(

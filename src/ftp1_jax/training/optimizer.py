@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import paths as _paths
 from ftp1_jax.training.config import OptimizerConfig
 from ftp1_jax.training.config import ScheduleConfig
@@ -51,7 +52,7 @@ def global_norm(tree: Any) -> jax.Array:
 def weight_decay_mask(params: Mapping[str, Any], cfg: OptimizerConfig) -> dict[str, Any]:
     """Nested dict of Python bools: True where weight decay applies."""
     patterns = _paths.compile_patterns(cfg.no_weight_decay, "optimizer.no_weight_decay")
-    _paths.check_patterns_used(_paths.flatten(params), patterns, "optimizer.no_weight_decay")
+    _paths.check_patterns_used(params_io.flatten(params, sep="/"), patterns, "optimizer.no_weight_decay")
     return _paths.map_with_path(lambda p, _: not _paths.matches_any(p, patterns), params)
 
 

@@ -1,4 +1,5 @@
-"""Parameter trees as slash paths: flattening, regex selection, and the sensor-key convention.
+"""Parameter trees as slash paths (``params_io.flatten(tree, sep="/")``): regex selection and the sensor-key
+convention.
 
 Convention: every parameter under `.../tactile/encoders/<key>/...` belongs to the tactile sensor `<key>` and
 receives gradient in a step only if some device's batch has `tactile_present/<key>` true for some row;
@@ -13,36 +14,14 @@ from collections.abc import Iterable
 from collections.abc import Mapping
 from typing import Any
 
+from ftp1_jax.shared import params_io
+
 ENCODER_PATH = re.compile(r"(?:^|/)tactile/encoders/([^/]+)/")
 
 
-def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dict -> {"a/b/c": leaf}. Keys are turned into strings."""
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        path = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            out.update(flatten(value, path + "/"))
-        else:
-            out[path] = value
-    return out
-
-
-def unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
-    """{"a/b/c": leaf} -> nested dict (inverse of `flatten`)."""
-    out: dict[str, Any] = {}
-    for path, value in flat.items():
-        node = out
-        *parents, last = path.split("/")
-        for key in parents:
-            node = node.setdefault(key, {})
-        node[last] = value
-    return out
-
-
 def map_with_path(fn: Callable[[str, Any], Any], tree: Mapping[str, Any]) -> dict[str, Any]:
-    """Apply `fn(path, leaf)` to every leaf of a nested dict, keeping the structure."""
-    return unflatten({p: fn(p, v) for p, v in flatten(tree).items()})
+    """Apply `fn(path, leaf)` to every leaf of a nested dict (slash paths), keeping the structure."""
+    return params_io.unflatten({p: fn(p, v) for p, v in params_io.flatten(tree, sep="/").items()}, sep="/")
 
 
 def compile_patterns(patterns: Iterable[str], what: str) -> list[re.Pattern[str]]:

@@ -18,6 +18,7 @@ from jax.sharding import Mesh
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import paths as _paths
 from ftp1_jax.training.config import ShardingConfig
 
@@ -118,7 +119,7 @@ def named(mesh: Mesh, specs: Any) -> Any:
 
 def unsharded_fraction(params: Mapping[str, Any], specs: Mapping[str, Any]) -> float:
     """Fraction of parameter bytes kept whole on every device (a MaxText-style guard rail)."""
-    flat_p, flat_s = _paths.flatten(params), _paths.flatten(specs)
+    flat_p, flat_s = params_io.flatten(params, sep="/"), params_io.flatten(specs, sep="/")
     total = sum(math.prod(v.shape) * np.dtype(v.dtype).itemsize for v in flat_p.values())
     whole = sum(
         math.prod(v.shape) * np.dtype(v.dtype).itemsize

@@ -7,7 +7,7 @@ from typing import Any
 
 import jax
 
-from ftp1_jax.training import paths as _paths
+from ftp1_jax.shared import params_io
 
 
 @jax.tree_util.register_dataclass
@@ -25,13 +25,15 @@ class TrainState:
 
 def split_trainable(params: dict[str, Any], trainable: dict[str, bool]) -> tuple[dict, dict]:
     """Nested params -> (trainable subtree, frozen subtree) by a nested bool mask."""
-    flat, mask = _paths.flatten(params), _paths.flatten(trainable)
+    flat, mask = params_io.flatten(params, sep="/"), params_io.flatten(trainable, sep="/")
     return (
-        _paths.unflatten({k: v for k, v in flat.items() if mask[k]}),
-        _paths.unflatten({k: v for k, v in flat.items() if not mask[k]}),
+        params_io.unflatten({k: v for k, v in flat.items() if mask[k]}, sep="/"),
+        params_io.unflatten({k: v for k, v in flat.items() if not mask[k]}, sep="/"),
     )
 
 
 def join(trainable: dict[str, Any], frozen: dict[str, Any]) -> dict[str, Any]:
     """Inverse of `split_trainable`."""
-    return _paths.unflatten({**_paths.flatten(trainable), **_paths.flatten(frozen)})
+    return params_io.unflatten(
+        {**params_io.flatten(trainable, sep="/"), **params_io.flatten(frozen, sep="/")}, sep="/"
+    )

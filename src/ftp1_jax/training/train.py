@@ -15,13 +15,13 @@ from jax.sharding import NamedSharding
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.models import lora as _lora
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
 from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import init as _init
 from ftp1_jax.training import metrics as _metrics
-from ftp1_jax.training import paths as _paths
 from ftp1_jax.training import sharding as _sharding
 from ftp1_jax.training import state as _state
 from ftp1_jax.training import weights as _weights
@@ -132,11 +132,11 @@ def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
         return state
     taken, fresh = _weights.merge_pretrained(state.params, sources, config.init)
     log.info("init: %d params from checkpoints, %d fresh", len(taken), len(fresh))
-    flat = _paths.flatten(state.params)
-    shardings = _paths.flatten(_sharding.named(mesh, spec.specs))
+    flat = params_io.flatten(state.params, sep="/")
+    shardings = params_io.flatten(_sharding.named(mesh, spec.specs), sep="/")
     for path, value in taken.items():
         flat[path] = jax.device_put(value, shardings[path])
-    return _init.init_optimizer(spec, mesh, _paths.unflatten(flat), state.rng)
+    return _init.init_optimizer(spec, mesh, params_io.unflatten(flat, sep="/"), state.rng)
 
 
 def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], list[str]]:

@@ -65,12 +65,12 @@ def merge_pretrained(
 ) -> tuple[dict[str, Any], list[str]]:
     """fresh: nested ShapeDtypeStruct/arrays of the model; loaded: {source: nested numpy params}.
     Returns ({path: numpy array} for the parameters taken from a checkpoint, [paths kept fresh])."""
-    flat_fresh = _paths.flatten(fresh)
+    flat_fresh = params_io.flatten(fresh, sep="/")
     reinit = _paths.compile_patterns(cfg.reinit, "init.reinit")
     allow = _paths.compile_patterns(cfg.allow_missing, "init.allow_missing")
     taken: dict[str, Any] = {}
     for source, tree in loaded.items():
-        flat = _paths.flatten(tree)
+        flat = params_io.flatten(tree, sep="/")
         extra = sorted(set(flat) - set(flat_fresh))
         if extra:
             log.warning(
