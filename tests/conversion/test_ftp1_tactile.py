@@ -14,7 +14,8 @@ from safetensors.numpy import save_file
 from ftp1_jax.conversion import ftp1_tactile as F
 from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.t3 import ConversionError
-from ftp1_jax.conversion.t3 import module_from_params
+from ftp1_jax.models.loading import abstract_params
+from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.models.tactile import StateEncoder
 
 HEADS = dict(encoder_heads=2, trunk_heads=2)  # tiny_overrides.json t3.encoder_heads / trunk_heads
@@ -224,7 +225,7 @@ def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
         sensor, typ, *shape = key.split("_")
         specs.append(TactileSpec(sensor, typ, tuple(int(s) for s in shape)))
     config = TactileBankConfig(token_dim=512, specs=tuple(specs))
-    target = flatten_dict(t3.abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
+    target = flatten_dict(abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
     by_str = {t3.path_str(p): v for p, v in target.items()}
 
     def expected(rules):

@@ -12,6 +12,8 @@ from flax.traverse_util import flatten_dict
 
 from ftp1_jax.conversion import t3
 from ftp1_jax.conversion.torch_pickle import load_state_dict
+from ftp1_jax.models.loading import abstract_params
+from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.tools import parity_t3
 
 OUTPUTS = ("encoder_embed_tokens", "encoder_tokens", "trunk_tokens", "cls_feature", "trunk_global_pool")
@@ -129,7 +131,7 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
     for p, v in flat_exp.items():
         np.testing.assert_array_equal(np.asarray(flat_back[p]), v)
     # loadable into a fresh module straight from the file's (string-keyed) tree
-    enc = t3.module_from_params(
+    enc = module_from_params(
         lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4).build(rngs=nnx.Rngs(0)),
         back["encoders"]["mini"],
     )
@@ -161,7 +163,7 @@ def test_t3_encoder_at_other_image_size(state_dicts):
     enc_sd, _ = state_dicts
     params = t3.convert_t3_encoder(enc_sd, num_heads=4, img_size=(112, 112))
     assert params["pos_embed"].shape == (1, 1 + 49, 64)
-    enc = t3.module_from_params(
+    enc = module_from_params(
         lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4, img_size=(112, 112)).build(rngs=nnx.Rngs(0)),
         params,
     )
@@ -180,7 +182,7 @@ def test_full_size_t3_medium_key_set_is_exactly_covered(shared_reference):
         ("encoder", enc_geo, t3.t3_encoder_rules("", (), enc_geo.depth)),
         ("trunk", trunk_geo, t3.t3_trunk_rules("", (), trunk_geo.depth)),
     ):
-        target = flatten_dict(t3.abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
+        target = flatten_dict(abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
         by_str = {t3.path_str(p): v for p, v in target.items()}
         ours = {r.src: t3._source_shape(r.kind, tuple(by_str[t3.path_str(r.dst)].shape)) for r in rules}
         theirs = {e["key"]: tuple(e["shape"]) for e in listing[part]["keys"]}

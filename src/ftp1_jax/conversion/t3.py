@@ -36,6 +36,7 @@ from ftp1_jax.conversion.tree_map import Skip
 from ftp1_jax.conversion.tree_map import Target
 from ftp1_jax.conversion.tree_map import convert_tree
 from ftp1_jax.conversion.tree_map import path_str
+from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.vit import T3SensorEncoder
 from ftp1_jax.models.vit import T3Trunk
 
@@ -86,33 +87,6 @@ def _transform(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray
     else:
         raise ValueError(f"unknown rule kind {kind!r}")
     return np.ascontiguousarray(y, dtype=np.float32)
-
-
-# ---- building modules -----------------------------------------------------------------------------
-
-
-def abstract_params(make: Any) -> dict:
-    """Pure dict of ``jax.ShapeDtypeStruct`` for the params of the module built by ``make()``."""
-    with nnx.use_eager_sharding(False):
-        abs_model = nnx.eval_shape(make)
-    return nnx.to_pure_dict(nnx.state(abs_model, nnx.Param))
-
-
-def module_from_params(make: Any, params: Mapping) -> Any:
-    """Build the module ``make()`` abstractly (no random init, so no eager compile cost) and fill it with
-    ``params`` (a complete pure dict, e.g. a converter's output). Returns the concrete module."""
-    with nnx.use_eager_sharding(False):
-        abs_model = nnx.eval_shape(make)
-    graphdef, state = nnx.split(abs_model)
-    nnx.replace_by_pure_dict(state, jax.tree_util.tree_map(jax.numpy.asarray, dict(params)))
-    leftover = [
-        path_str(p)
-        for p, v in traverse_util.flatten_dict(nnx.to_pure_dict(state)).items()
-        if isinstance(v, jax.ShapeDtypeStruct)
-    ]
-    if leftover:
-        raise ConversionError(f"module_from_params: params leave these leaves unfilled: {leftover}")
-    return nnx.merge(graphdef, state)
 
 
 @dataclasses.dataclass

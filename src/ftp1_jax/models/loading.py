@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from collections.abc import Mapping
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,15 +14,25 @@ from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.shared import params_io
 
 
+def abstract_module(make: Callable[[], nnx.Module]) -> nnx.Module:
+    """The module ``make()`` builds, with ShapeDtypeStruct leaves (``nnx.eval_shape``; no memory, no compile)."""
+    with nnx.use_eager_sharding(False):
+        return nnx.eval_shape(make)
+
+
+def abstract_params(make: Callable[[], nnx.Module]) -> dict:
+    """Pure dict of ``jax.ShapeDtypeStruct`` for the params of the module ``make()`` builds."""
+    return nnx.to_pure_dict(nnx.state(abstract_module(make), nnx.Param))
+
+
 def abstract_model(cfg: ModelConfig) -> nnx.Module:
-    """The model with ShapeDtypeStruct leaves (``nnx.eval_shape``)."""
-    return nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))
+    """The model of ``cfg`` with ShapeDtypeStruct leaves."""
+    return abstract_module(lambda: cfg.create(nnx.Rngs(0)))
 
 
 def param_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], jax.ShapeDtypeStruct]:
     """Flat {path: ShapeDtypeStruct} of every parameter of the model built from ``cfg``."""
-    pure = nnx.to_pure_dict(nnx.state(abstract_model(cfg), nnx.Param))
-    return params_io.flatten(pure)
+    return params_io.flatten(abstract_params(lambda: cfg.create(nnx.Rngs(0))))
 
 
 def init_params(cfg: ModelConfig, seed: int = 0) -> dict[tuple[str, ...], np.ndarray]:
@@ -30,30 +43,44 @@ def init_params(cfg: ModelConfig, seed: int = 0) -> dict[tuple[str, ...], np.nda
     }
 
 
-def model_from_params(cfg: ModelConfig, params: dict, *, dtype=None) -> nnx.Module:
-    """Build the model and fill it with ``params`` (nested pure dict or flat {path: array}); shapes are checked.
+def module_from_params(make: Callable[[], nnx.Module], params: Mapping, *, dtype=None) -> nnx.Module:
+    """The one builder of a module from a parameter tree: build ``make()`` abstractly (no random init, so no
+    eager compile cost) and fill every parameter from ``params`` (nested pure dict or flat {path tuple: array}).
 
-    ``dtype`` (e.g. jnp.bfloat16) casts every parameter, as openpi's inference loader does.
+    Every parameter must be given once with the model's shape; a missing, unexpected or mis-shaped leaf is a
+    ValueError naming the paths. ``dtype`` casts every parameter (e.g. jnp.bfloat16, as openpi's inference
+    loader does); by default they become float32.
     """
-    flat = params if params and isinstance(next(iter(params)), tuple) else params_io.flatten(params)
-    abstract = abstract_model(cfg)
+    flat = (
+        {tuple(str(k) for k in p): v for p, v in params.items()}
+        if params and isinstance(next(iter(params)), tuple)
+        else params_io.flatten(params)
+    )
+    abstract = abstract_module(make)
     graphdef, state = nnx.split(abstract)
     expected = params_io.flatten(nnx.to_pure_dict(nnx.state(abstract, nnx.Param)))
     missing = sorted("/".join(p) for p in expected if p not in flat)
     extra = sorted("/".join(p) for p in flat if p not in expected)
     if missing or extra:
         raise ValueError(
-            f"parameter tree does not match the model: missing {missing[:8]}, unexpected {extra[:8]}"
+            f"parameter tree does not match the {type(abstract).__name__}: missing {missing[:8]}"
+            f"{' ...' if len(missing) > 8 else ''}, unexpected {extra[:8]}{' ...' if len(extra) > 8 else ''}"
         )
     for p, sds in expected.items():
         if tuple(np.shape(flat[p])) != tuple(sds.shape):
             raise ValueError(
                 f"parameter {'/'.join(p)}: expected shape {tuple(sds.shape)}, found {np.shape(flat[p])}"
             )
-    cast = (lambda x: jnp.asarray(x, dtype)) if dtype is not None else (lambda x: jnp.asarray(x, jnp.float32))
-    pure = params_io.unflatten({p: cast(v) for p, v in flat.items()})
-    nnx.replace_by_pure_dict(state, pure)
+    cast_to = jnp.float32 if dtype is None else dtype
+    nnx.replace_by_pure_dict(
+        state, params_io.unflatten({p: jnp.asarray(v, cast_to) for p, v in flat.items()})
+    )
     return nnx.merge(graphdef, state)
+
+
+def model_from_params(cfg: ModelConfig, params: Mapping, *, dtype=None) -> nnx.Module:
+    """The model of ``cfg`` filled with ``params`` (``module_from_params``: shapes checked, ``dtype`` cast)."""
+    return module_from_params(lambda: cfg.create(nnx.Rngs(0)), params, dtype=dtype)
 
 
 def randomize_constant_params(model: nnx.Module, seed: int = 0, scale: float = 0.1) -> nnx.Module:

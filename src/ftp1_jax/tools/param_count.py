@@ -17,17 +17,12 @@ from flax import nnx
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.config import model_config_names
-
-
-def abstract_params(cfg: ModelConfig) -> nnx.State:
-    """The model's parameter state as ShapeDtypeStructs (no memory allocated)."""
-    model = nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))
-    return nnx.state(model, nnx.Param)
+from ftp1_jax.models.loading import abstract_params
 
 
 def count_params(cfg: ModelConfig) -> tuple[int, dict[str, int]]:
     """(total, per top-level module) parameter counts of the model built from ``cfg``."""
-    pure = nnx.to_pure_dict(abstract_params(cfg))
+    pure = abstract_params(lambda: cfg.create(nnx.Rngs(0)))
     per_module = {k: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(v)) for k, v in pure.items()}
     return sum(per_module.values()), per_module
 

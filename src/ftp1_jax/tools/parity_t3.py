@@ -20,6 +20,7 @@ from flax import nnx
 
 from ftp1_jax.conversion import t3
 from ftp1_jax.conversion.torch_pickle import load_state_dict
+from ftp1_jax.models.loading import module_from_params
 
 
 def _fixture_heads(fixture: pathlib.Path) -> tuple[int | None, int | None]:
@@ -49,13 +50,13 @@ def build_from_fixture(
     enc_file = ckpt / "encoders" / f"{sensor}.pth"
     enc_sd = load_state_dict(enc_file)
     geo_e = t3.t3_encoder_geometry(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file))
-    encoder = t3.module_from_params(
+    encoder = module_from_params(
         lambda: geo_e.build(rngs=nnx.Rngs(0)),
         t3.convert_t3_encoder(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file)),
     )
     trunk_sd = load_state_dict(ckpt / "trunk.pth")
     geo_t = t3.t3_trunk_geometry(trunk_sd, num_heads=trunk_heads, where=str(ckpt / "trunk.pth"))
-    trunk = t3.module_from_params(
+    trunk = module_from_params(
         lambda: geo_t.build(rngs=nnx.Rngs(0)), t3.convert_t3_trunk(trunk_sd, num_heads=trunk_heads)
     )
     return encoder, trunk, sensor
