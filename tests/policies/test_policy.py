@@ -209,7 +209,7 @@ def test_bad_inputs_give_clear_errors(ckpt, policy, fixture):
         create_trained_policy(ckpt, domain="Nope")
     with pytest.raises(CheckpointError, match="is not a checkpoint"):
         create_trained_policy(ckpt / "assets", domain="TinyGripper_Train")
-    with pytest.raises(ValueError, match=r"no robot layout named 'arm7_grip'.*did you mean 'arm7_gripper'"):
+    with pytest.raises(ValueError, match=r"no robot layout named 'arm7_grip'.*Did you mean 'arm7_gripper'"):
         create_trained_policy(ckpt, robot="arm7_grip")
     obs = raw_obs(fixture, 0)
     with pytest.raises(InputValidationError, match=r"key 'state': expected shape \(120,\), found \(7,\)"):

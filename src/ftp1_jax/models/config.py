@@ -19,6 +19,7 @@ from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
 from ftp1_jax.models.lora import LoRAConfig
 from ftp1_jax.shared.configs import config_dir
+from ftp1_jax.shared.presets import deep_merge
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
@@ -193,14 +194,17 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
-        """Build from a plain dict (e.g. a TOML table); unknown keys are an error naming them."""
+        """Build from a plain dict (e.g. a TOML table); unknown keys are an error naming them. A ``base`` key names
+        a preset that ``d`` is merged over (``shared.presets.deep_merge``, as preset files and training configs)."""
         d = dict(d)
         base = d.pop("base", None)
+        if base:
+            d = deep_merge(load_preset(config_dir("models"), base, "model config"), d)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown model config field(s) {unknown}; known fields: {sorted(names)}")
-        start = get_model_config(base) if base else cls()
+        start = cls()
         if isinstance(d.get("lora"), dict):  # a partial table (e.g. one CLI override) keeps the other values
             d["lora"] = LoRAConfig.from_dict(d["lora"], base=start.lora)
         return dataclasses.replace(start, **d)
@@ -234,5 +238,6 @@ def model_config_names() -> list[str]:
 
 
 def get_model_config(name: str) -> ModelConfig:
-    """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``)."""
+    """Load the named preset ``configs/models/<name>.toml`` (which may set ``base = "<other preset>"``; the base chain
+    is merged by ``shared.presets.load_preset``, the loader of every preset)."""
     return ModelConfig.from_dict(load_preset(config_dir("models"), name, "model config"))

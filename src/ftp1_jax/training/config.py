@@ -14,7 +14,6 @@ import difflib
 import importlib
 import json
 import pathlib
-import tomllib
 import types
 import typing
 from collections.abc import Mapping
@@ -22,6 +21,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from ftp1_jax.shared.configs import config_dir as _locate_config_dir
+from ftp1_jax.shared.presets import PresetError
+from ftp1_jax.shared.presets import is_preset_path
+from ftp1_jax.shared.presets import load_preset
+from ftp1_jax.shared.presets import preset_name
+from ftp1_jax.shared.presets import preset_names
 
 # Where the owner-typed sections come from ("module:attribute"); one line each to re-point.
 SECTION_TYPES: dict[str, str] = {
@@ -221,59 +225,20 @@ def _schema_types(section_types: Mapping[str, type]) -> dict[str, Any]:
 
 def available_configs(config_dir: pathlib.Path | None = None) -> list[str]:
     """Names of the TOML configs in `config_dir` (default: the located `configs/train/`)."""
-    return sorted(p.stem for p in _train_dir(config_dir).glob("*.toml"))
+    return preset_names(_train_dir(config_dir))
 
 
 def _train_dir(config_dir: pathlib.Path | None) -> pathlib.Path:
     return _locate_config_dir("train") if config_dir is None else pathlib.Path(config_dir)
 
 
-def _deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in top.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
-            out[key] = _deep_merge(dict(out[key]), value)
-        else:
-            out[key] = value
-    return out
-
-
-def is_config_path(name: str) -> bool:
-    """True when `name` names a TOML file (`my_robot.toml`, `configs/x.toml`) rather than a config in config_dir."""
-    return name.endswith(".toml")
-
-
-def config_name(name: str) -> str:
-    """The config's name: the file stem for a path, else `name` itself."""
-    return pathlib.Path(name).stem if is_config_path(name) else name
-
-
-def _load_toml_chain(name: str, config_dir: pathlib.Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
-    """The merged tables of `name` and its `base` chain. `name` is a config in `config_dir` or a path to a TOML
-    file (a user's own config); a `base` name is looked up in `config_dir`, a `base` path beside the file."""
-    if name in seen:
-        raise ConfigError(f"config inheritance cycle: {' -> '.join((*seen, name))}")
-    path = pathlib.Path(name) if is_config_path(name) else config_dir / f"{name}.toml"
-    if is_config_path(name) and not path.is_file():
-        raise ConfigError(f"config file {path} does not exist (a path given as --config must be a TOML file)")
-    if not path.is_file():
-        names = available_configs(config_dir)
-        close = difflib.get_close_matches(name, names, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(
-            f"no training config named {name!r} in {config_dir} (have: {', '.join(names)}).{hint}"
-        )
-    with path.open("rb") as f:
-        try:
-            raw = tomllib.load(f)
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: invalid TOML ({err})") from err
-    base = raw.pop("base", None)
-    if base is None:
-        return raw
-    if is_config_path(base) and not pathlib.Path(base).is_absolute():
-        base = str(path.parent / base)  # a file's base file sits beside it
-    return _deep_merge(_load_toml_chain(base, config_dir, (*seen, name)), raw)
+def _load_toml_chain(name: str, config_dir: pathlib.Path) -> dict[str, Any]:
+    """The merged tables of `name` and its `base` chain (`shared.presets.load_preset`: the one preset loader, deep
+    merge). `name` is a config in `config_dir` or a path to a TOML file (a user's own config)."""
+    try:
+        return load_preset(config_dir, name, "training config")
+    except PresetError as err:
+        raise ConfigError(str(err)) from err
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -495,10 +460,10 @@ def get_config(
     `config_dir` defaults to the located `configs/train/` (`ftp1_jax.shared.configs.config_dir`)."""
     config_dir = _train_dir(config_dir)
     raw = _load_toml_chain(name, config_dir)
-    stem = config_name(name)
+    stem = preset_name(name)
     raw.setdefault("name", stem)
     if raw["name"] != stem:
-        where = name if is_config_path(name) else config_dir / (name + ".toml")
+        where = name if is_preset_path(name) else config_dir / (name + ".toml")
         raise ConfigError(f"{where}: sets name={raw['name']!r}; the name is the file stem")
     resolved = resolve_section_types(section_types)
     schema = _schema_types(resolved)
