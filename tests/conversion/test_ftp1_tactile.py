@@ -12,8 +12,9 @@ from flax.traverse_util import flatten_dict
 from safetensors.numpy import save_file
 
 from ftp1_jax.conversion import ftp1_tactile as F
+from ftp1_jax.conversion import tree_map
 from ftp1_jax.conversion.safetensors_io import load_safetensors
-from ftp1_jax.conversion.t3 import ConversionError
+from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.models.tactile import StateEncoder
@@ -214,7 +215,6 @@ def _assert_same_tree(a, b):
 
 def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
     """Rules + the abstract full-size bank reproduce every tactile key/shape FTP-1's release writes."""
-    from ftp1_jax.conversion import t3
     from ftp1_jax.models.tactile import TactileBankConfig
     from ftp1_jax.models.tactile import TactileEncoderBank
     from ftp1_jax.models.tactile import TactileSpec
@@ -226,10 +226,12 @@ def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
         specs.append(TactileSpec(sensor, typ, tuple(int(s) for s in shape)))
     config = TactileBankConfig(token_dim=512, specs=tuple(specs))
     target = flatten_dict(abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
-    by_str = {t3.path_str(p): v for p, v in target.items()}
+    by_str = {tree_map.path_str(p): v for p, v in target.items()}
 
     def expected(rules):
-        return {r.src: t3._source_shape(r.kind, tuple(by_str[t3.path_str(r.dst)].shape)) for r in rules}
+        return {
+            r.src: tree_map.source_shape(r.kind, tuple(by_str[tree_map.path_str(r.dst)].shape)) for r in rules
+        }
 
     def listed(d):
         return {k: tuple(v[0]) for k, v in d.items()}

@@ -10,7 +10,9 @@ import pytest
 from flax import nnx
 from flax.traverse_util import flatten_dict
 
+from ftp1_jax.conversion import pos_embed
 from ftp1_jax.conversion import t3
+from ftp1_jax.conversion import tree_map
 from ftp1_jax.conversion.torch_pickle import load_state_dict
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
@@ -142,20 +144,22 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
 
 def test_pos_embed_bicubic_matches_torch_rule():
     # torch cubic convolution, A = -0.75: taps at t = 0.5 weigh [-3/32, 19/32, 19/32, -3/32]
-    np.testing.assert_allclose(t3._cubic_weights(np.array([0.5]))[0], [-0.09375, 0.59375, 0.59375, -0.09375])
+    np.testing.assert_allclose(
+        pos_embed.cubic_weights(np.array([0.5]))[0], [-0.09375, 0.59375, 0.59375, -0.09375]
+    )
     rng = np.random.default_rng(0)
     pe = rng.normal(size=(1, 1 + 16, 3)).astype(np.float32)
-    np.testing.assert_array_equal(t3.interpolate_pos_embed(pe, (4, 4)), pe)
-    out = t3.interpolate_pos_embed(pe, (8, 8))
+    np.testing.assert_array_equal(pos_embed.interpolate_pos_embed(pe, (4, 4)), pe)
+    out = pos_embed.interpolate_pos_embed(pe, (8, 8))
     assert out.shape == (1, 65, 3)
     np.testing.assert_array_equal(out[:, 0], pe[:, 0])  # CLS row untouched
     grid = pe[0, 1:].reshape(4, 4, 3).astype(np.float64)
     # output (5, 6) -> source (2.25, 2.75): rows 1..4 (clamped to 3) x cols 1..4 (clamped to 3)
-    wy, wx = t3._cubic_weights(np.array([0.25, 0.75]))
+    wy, wx = pos_embed.cubic_weights(np.array([0.25, 0.75]))
     rows, cols = np.clip(np.arange(1, 5), 0, 3), np.clip(np.arange(1, 5), 0, 3)
     expected = np.einsum("i,j,ijd->d", wy, wx, grid[rows][:, cols])
     np.testing.assert_allclose(out[0, 1 + 5 * 8 + 6], expected, rtol=1e-6)
-    const = t3.interpolate_pos_embed(np.ones((1, 17, 2), np.float32), (6, 6))
+    const = pos_embed.interpolate_pos_embed(np.ones((1, 17, 2), np.float32), (6, 6))
     np.testing.assert_allclose(const, 1.0, rtol=1e-6)
 
 
@@ -183,8 +187,10 @@ def test_full_size_t3_medium_key_set_is_exactly_covered(shared_reference):
         ("trunk", trunk_geo, t3.t3_trunk_rules("", (), trunk_geo.depth)),
     ):
         target = flatten_dict(abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
-        by_str = {t3.path_str(p): v for p, v in target.items()}
-        ours = {r.src: t3._source_shape(r.kind, tuple(by_str[t3.path_str(r.dst)].shape)) for r in rules}
+        by_str = {tree_map.path_str(p): v for p, v in target.items()}
+        ours = {
+            r.src: tree_map.source_shape(r.kind, tuple(by_str[tree_map.path_str(r.dst)].shape)) for r in rules
+        }
         theirs = {e["key"]: tuple(e["shape"]) for e in listing[part]["keys"]}
         assert ours == theirs, part
         assert len(rules) == len(target) == listing[part]["num_keys"]

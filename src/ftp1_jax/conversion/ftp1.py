@@ -24,7 +24,7 @@ from ftp1_jax.conversion.tree_map import ConversionReport
 from ftp1_jax.conversion.tree_map import Skip
 from ftp1_jax.conversion.tree_map import Target
 from ftp1_jax.conversion.tree_map import convert_tree
-from ftp1_jax.conversion.tree_map import regex_rule
+from ftp1_jax.conversion.tree_map import regex_decide
 from ftp1_jax.models import gemma
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import TactileSensorConfig
@@ -215,7 +215,7 @@ def make_rules(cfg: ModelConfig):
             lambda m: Skip("future-tactile prediction expert (FTP-1 variant)"),
         ),
     ]
-    return regex_rule(table)
+    return regex_decide(table)
 
 
 def _norm_name(torch_name: str) -> str:

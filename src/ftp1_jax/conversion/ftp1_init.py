@@ -33,8 +33,8 @@ FRESH = (
 )
 
 
-def _rule(cond_dim: int):
-    def rule(key: str):
+def _decide(cond_dim: int):
+    def decide(key: str):
         if key.startswith(("action_in_proj/", "action_out_proj/")):
             return Skip("action projections are trained from scratch (pi0.5: 32-D actions, FTP-1: 120-D)")
         decision = openpi_conv.RULES(key)
@@ -42,7 +42,7 @@ def _rule(cond_dim: int):
             return Target(decision.path, lambda k: openpi_conv.adarms_rows_for_wider_condition(k, cond_dim))
         return decision
 
-    return rule
+    return decide
 
 
 def convert_openpi_to_ftp1_params(source: dict, cfg: ModelConfig, *, seed: int = 0):
@@ -55,7 +55,7 @@ def convert_openpi_to_ftp1_params(source: dict, cfg: ModelConfig, *, seed: int =
     flat, report = convert_tree(
         source,
         param_shapes(cfg),
-        _rule(cfg.adarms_cond_dim),
+        _decide(cfg.adarms_cond_dim),
         init=init_params(cfg, seed),
         allow_init=FRESH,
         where="openpi pi0.5",

@@ -30,12 +30,12 @@ from flax import traverse_util
 
 from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.safetensors_io import read_safetensors_header
-from ftp1_jax.conversion.t3 import Rule
 from ftp1_jax.conversion.t3 import block_depth
-from ftp1_jax.conversion.t3 import convert_by_rules
 from ftp1_jax.conversion.t3 import t3_encoder_rules
 from ftp1_jax.conversion.t3 import t3_trunk_rules
 from ftp1_jax.conversion.tree_map import ConversionError
+from ftp1_jax.conversion.tree_map import Rule
+from ftp1_jax.conversion.tree_map import convert_by_rules
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.models.tactile import StateEncoder

@@ -17,7 +17,7 @@ from ftp1_jax.conversion.tree_map import ConversionReport
 from ftp1_jax.conversion.tree_map import PathTuple
 from ftp1_jax.conversion.tree_map import Target
 from ftp1_jax.conversion.tree_map import convert_tree
-from ftp1_jax.conversion.tree_map import regex_rule
+from ftp1_jax.conversion.tree_map import regex_decide
 from ftp1_jax.shared import params_io
 
 OPENPI_EXPERTS = ("vlm", "action")  # openpi expert index -> our expert name
@@ -56,7 +56,7 @@ def _norm_leaf(leaf: str) -> tuple[str, ...]:
     return ("scale",) if leaf == "scale" else ("modulation", leaf.split("/")[-1])
 
 
-RULES = regex_rule(
+RULES = regex_decide(
     [
         (r"PaliGemma/llm/embedder/input_embedding", lambda m: Target(("llm", "embedder", "input_embedding"))),
         (

@@ -19,148 +19,26 @@ import json
 import math
 import pathlib
 import re
-from collections.abc import Iterable
 from collections.abc import Mapping
-from collections.abc import Sequence
 from typing import Any
-from typing import Literal
 
 import jax
 import numpy as np
 from flax import nnx
-from flax import traverse_util
 
+from ftp1_jax.conversion.pos_embed import interpolate_pos_embed
 from ftp1_jax.conversion.torch_pickle import load_state_dict
 from ftp1_jax.conversion.tree_map import ConversionError
-from ftp1_jax.conversion.tree_map import Skip
-from ftp1_jax.conversion.tree_map import Target
-from ftp1_jax.conversion.tree_map import convert_tree
-from ftp1_jax.conversion.tree_map import path_str
+from ftp1_jax.conversion.tree_map import ConversionResult
+from ftp1_jax.conversion.tree_map import Rule
+from ftp1_jax.conversion.tree_map import convert_by_rules
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.vit import T3SensorEncoder
 from ftp1_jax.models.vit import T3Trunk
+from ftp1_jax.shared import params_io
+from ftp1_jax.shared.files import atomic_write_text
 
-Kind = Literal["copy", "linear", "conv", "qkv", "qkv_bias", "attn_out"]
 STANDARD_HEADS = {192: 3, 384: 6, 768: 12, 1024: 16}
-
-
-@dataclasses.dataclass(frozen=True)
-class Rule:
-    """Fill target leaf ``dst`` (a param path) from source key ``src`` with transform ``kind``."""
-
-    src: str
-    dst: tuple[str | int, ...]
-    kind: Kind = "copy"
-
-
-# ---- transforms -------------------------------------------------------------------------------------
-
-
-def _source_shape(kind: Kind, target: tuple[int, ...]) -> tuple[int, ...]:
-    """The torch shape a source tensor must have to become a target leaf of shape ``target``."""
-    if kind == "copy":
-        return target
-    if kind == "linear":  # (in, out) <- (out, in)
-        return (target[1], target[0])
-    if kind == "conv":  # (kh, kw, in, out) <- (out, in, kh, kw)
-        return (target[3], target[2], target[0], target[1])
-    if kind == "qkv":  # (D, 3, N, H) <- (3*N*H, D)
-        return (target[1] * target[2] * target[3], target[0])
-    if kind == "qkv_bias":  # (3, N, H) <- (3*N*H,)
-        return (math.prod(target),)
-    if kind == "attn_out":  # (N, H, D) <- (D, N*H)
-        return (target[2], target[0] * target[1])
-    raise ValueError(f"unknown rule kind {kind!r}")
-
-
-def _transform(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray:
-    if kind == "copy":
-        y = x
-    elif kind == "linear":
-        y = x.T
-    elif kind == "conv":
-        y = x.transpose(2, 3, 1, 0)
-    elif kind in ("qkv", "attn_out"):
-        y = x.T.reshape(target)
-    elif kind == "qkv_bias":
-        y = x.reshape(target)
-    else:
-        raise ValueError(f"unknown rule kind {kind!r}")
-    return np.ascontiguousarray(y, dtype=np.float32)
-
-
-@dataclasses.dataclass
-class ConversionResult:
-    """Converted params plus the completeness bookkeeping."""
-
-    params: dict
-    used: list[str]
-    skipped: list[str]
-
-
-def convert_by_rules(
-    source: Mapping[str, np.ndarray],
-    rules: Iterable[Rule],
-    target: Mapping,
-    *,
-    where: str,
-    skip: Sequence[str] = (),
-) -> ConversionResult:
-    """Apply ``rules`` to ``source`` to fill every leaf of ``target`` (a pure dict of shapes) once.
-
-    ``skip`` lists regexes of source keys that are allowed to remain unused (reported as skipped). The
-    completeness rule is :func:`ftp1_jax.conversion.tree_map.convert_tree`'s; this adds the declarative
-    rows, the missing-key check (a rule's source key must exist) and the source-shape check per kind.
-    """
-    rules = list(rules)
-    flat_target = traverse_util.flatten_dict(target)
-    by_str = {path_str(p): p for p in flat_target}
-    table: dict[str, Target] = {}
-    for rule in rules:
-        dst_s = path_str(rule.dst)
-        if dst_s not in by_str:
-            raise ConversionError(
-                f"{where}: rule for {rule.src!r} targets {dst_s}, which the model does not have"
-            )
-        tshape = tuple(int(s) for s in flat_target[by_str[dst_s]].shape)
-        if rule.src not in source:
-            raise ConversionError(
-                f"{where}: missing key {rule.src!r} (needed for {dst_s}, shape {_source_shape(rule.kind, tshape)})"
-            )
-        if rule.src in table:
-            raise ConversionError(
-                f"{where}: two rules read {rule.src!r} ({path_str(table[rule.src].path)} and {dst_s})"
-            )
-        table[rule.src] = Target(by_str[dst_s], _checked_transform(rule, tshape, dst_s, where))
-    skip_res = [re.compile(s) for s in skip]
-
-    def decide(key: str) -> Target | Skip | None:
-        if key in table:
-            return table[key]
-        if any(r.fullmatch(key) for r in skip_res):
-            return Skip("matches the skip list")
-        return None
-
-    flat, report = convert_tree(dict(source), flat_target, decide, where=where)
-    return ConversionResult(
-        traverse_util.unflatten_dict(flat), [r.src for r in rules], sorted(report.skipped)
-    )
-
-
-def _checked_transform(rule: Rule, tshape: tuple[int, ...], dst_s: str, where: str):
-    """The value transform of one rule, checking the source tensor's dtype and (torch) shape first."""
-
-    def transform(x: np.ndarray) -> np.ndarray:
-        expected = _source_shape(rule.kind, tshape)
-        if tuple(x.shape) != expected:
-            raise ConversionError(
-                f"{where}: key {rule.src!r}: expected shape {expected}, found {tuple(x.shape)} (for {dst_s})"
-            )
-        if not np.issubdtype(x.dtype, np.floating) and x.dtype.name != "bfloat16":
-            raise ConversionError(f"{where}: key {rule.src!r}: expected a float tensor, found {x.dtype}")
-        return _transform(rule.kind, x.astype(np.float32), tshape)
-
-    return transform
 
 
 # ---- rules for timm ViT blocks ------------------------------------------------------------------------
@@ -331,49 +209,6 @@ def t3_trunk_geometry(
 # ---- public conversion ---------------------------------------------------------------------------------
 
 
-def _cubic_weights(t: np.ndarray, a: float = -0.75) -> np.ndarray:
-    """(n,) fractional offsets -> (n, 4) cubic-convolution weights for taps at -1, 0, 1, 2 (torch's A=-0.75)."""
-
-    def near(x):  # |x| <= 1
-        return ((a + 2) * x - (a + 3)) * x * x + 1
-
-    def far(x):  # 1 < |x| < 2
-        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
-
-    return np.stack([far(t + 1), near(t), near(1 - t), far(2 - t)], axis=-1)
-
-
-def bicubic_resize_torch(x: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-    """x (H, W, D) -> (h, w, D) like ``torch.nn.functional.interpolate(mode='bicubic', align_corners=False)``
-    (source coordinate (i + 0.5) * in/out - 0.5, A = -0.75, border taps clamped), computed in float64."""
-    out = np.asarray(x, np.float64)
-    for axis, n_out in enumerate(out_hw):
-        n_in = out.shape[axis]
-        src = (np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5
-        base = np.floor(src).astype(np.int64)
-        w = _cubic_weights(src - base)
-        idx = np.clip(base[:, None] + np.arange(-1, 3)[None], 0, n_in - 1)
-        taken = np.take(out, idx, axis=axis)  # axis -> (n_out, 4)
-        shape = [1] * taken.ndim
-        shape[axis], shape[axis + 1] = n_out, 4
-        out = (taken * w.reshape(shape)).sum(axis=axis + 1)
-    return out
-
-
-def interpolate_pos_embed(pos_embed: np.ndarray, new_grid: tuple[int, int], num_extra: int = 1) -> np.ndarray:
-    """T3/DeiT ``pos_embed`` (1, extra + g*g, D) -> (1, extra + h*w, D): the square patch grid is resized
-    bicubically (torch semantics), the CLS row is kept. As ``ViTEncoder.load`` does for other image sizes."""
-    pe = np.asarray(pos_embed, np.float32)
-    n = pe.shape[1] - num_extra
-    g = math.isqrt(n)
-    if pe.ndim != 3 or g * g != n:
-        raise ConversionError(f"pos_embed: expected (1, {num_extra} + g*g, D), found {pe.shape}")
-    if (g, g) == tuple(new_grid):
-        return pe
-    grid = bicubic_resize_torch(pe[0, num_extra:].reshape(g, g, -1), tuple(new_grid))
-    return np.concatenate([pe[:, :num_extra], grid.reshape(1, -1, pe.shape[-1]).astype(np.float32)], axis=1)
-
-
 def convert_t3_encoder(
     state_dict: Mapping[str, np.ndarray],
     *,
@@ -491,25 +326,16 @@ def convert_t3_checkpoint(
 def save_t3_orbax(
     dst: str | pathlib.Path, encoders: Mapping[str, dict], trunk: dict, report: dict
 ) -> pathlib.Path:
-    """Write ``{"encoders": {sensor: ...}, "trunk": ...}`` (pure dict, no ``value`` level, str keys) with
-    the project's params layout (``dst/params`` holding ``{"params": tree}``, see ``shared/params_io.py``)
-    and the report (with each file's geometry) as ``dst/t3_conversion.json``."""
-    from ftp1_jax.shared.params_io import save_params
-
+    """Write ``{"encoders": {sensor: ...}, "trunk": ...}`` with the project's params layout
+    (``shared/params_io.save_params``: ``dst/params`` holding ``{"params": tree}``, str keys) and the report (with
+    each file's geometry) as ``dst/t3_conversion.json``."""
     dst = pathlib.Path(dst).absolute()
     if (dst / "params").exists():
         raise FileExistsError(f"{dst / 'params'} already exists; choose an empty destination")
     dst.mkdir(parents=True, exist_ok=True)
-    tree = jax.tree_util.tree_map(np.asarray, _str_keys({"encoders": dict(encoders), "trunk": trunk}))
-    save_params(dst / "params", tree)
-    (dst / "t3_conversion.json").write_text(json.dumps(report, indent=1))
+    params_io.save_params(dst / "params", {"encoders": dict(encoders), "trunk": trunk})
+    atomic_write_text(dst / "t3_conversion.json", json.dumps(report, indent=1))
     return dst / "params"
-
-
-def _str_keys(tree: Any) -> Any:
-    if isinstance(tree, Mapping):
-        return {str(k): _str_keys(v) for k, v in tree.items()}
-    return tree
 
 
 def main_convert(src: pathlib.Path, dst: pathlib.Path) -> dict:
@@ -541,9 +367,7 @@ def load_params(path: str | pathlib.Path, *, image_shape: tuple[int, int, int] =
     """
     path = pathlib.Path(path)
     if (path / "params").exists() and (path / "t3_conversion.json").exists():
-        from ftp1_jax.shared.params_io import load_params as _load
-
-        tree = _load(path / "params")
+        tree = params_io.load_params(path / "params")
         encoders, trunk = tree.get("encoders", {}), tree.get("trunk", {})
     else:
         encoders, trunk, _ = convert_t3_checkpoint(path)

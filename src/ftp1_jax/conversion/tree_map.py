@@ -1,22 +1,33 @@
-"""Checked conversion of a foreign flat parameter dict into our parameter tree.
+"""The one rule engine of every importer: checked conversion of a foreign flat parameter dict into our tree.
 
-Every conversion is a pure function ``source -> (our pure dict, report)`` built from a *rule*: a function that maps
-one source key to ``(target path, value transform)`` or to ``Skip(reason)`` (``regex_rule`` builds one from a
-regex table, as the openpi and FTP-1 importers do; ``conversion.t3.convert_by_rules`` from a list of
-declarative (source key, target path, transform kind) rows, as the T3 and tactile importers do). ``convert_tree`` then enforces the
-completeness rule: every target leaf is filled exactly once (or explicitly left to fresh initialisation), every
-source key is used or reported as skipped, and every shape matches, each failure naming the key, the expected and
-the found shape.
+``convert_tree(source, target, decide)`` is the engine. ``decide`` maps one source key to a ``Target`` (target path
+and value transform), to ``Skip(reason)``, or to None (an unexpected key, an error). It is written one of two ways:
+
+- ``regex_decide(table)``: (regex, match -> Target | Skip) pairs, as the openpi and FTP-1 importers describe their
+  mapping;
+- ``convert_by_rules(source, rules, target)``: declarative ``Rule`` rows (source key, target path, transform
+  ``Kind``), as the T3 and tactile importers do; each row's source key must exist and its torch shape is checked
+  per kind before the transform.
+
+``convert_tree`` enforces the completeness rule: every target leaf is filled exactly once (or explicitly left to
+fresh initialisation), every source key is used or reported as skipped, and every shape matches, each failure
+naming the key, the expected and the found shape.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from collections.abc import Callable
+from collections.abc import Iterable
+from collections.abc import Mapping
+from collections.abc import Sequence
 from typing import Any
+from typing import Literal
 
 import numpy as np
+from flax import traverse_util
 
 PathTuple = tuple[str, ...]
 
@@ -36,7 +47,8 @@ class Target:
     transform: Callable[[np.ndarray], np.ndarray] | None = None
 
 
-Rule = Callable[[str], "Target | Skip | None"]
+# What a source key becomes: a target leaf, a deliberate skip, or None (unexpected: an error).
+Decide = Callable[[str], "Target | Skip | None"]
 
 
 class ConversionError(ValueError):
@@ -69,7 +81,7 @@ def path_str(path: tuple) -> str:
 def convert_tree(
     source: dict[str, np.ndarray],
     target: dict[PathTuple, Any],
-    rule: Rule,
+    decide: Decide,
     *,
     init: dict[PathTuple, np.ndarray] | None = None,
     allow_init: tuple[str, ...] = (),
@@ -84,7 +96,7 @@ def convert_tree(
     out: dict[PathTuple, np.ndarray] = {}
     unmapped = []
     for key in sorted(source):
-        decision = rule(key)
+        decision = decide(key)
         if decision is None:
             unmapped.append(key)
             continue
@@ -133,15 +145,137 @@ def convert_tree(
     return out, report
 
 
-def regex_rule(table: list[tuple[str, Callable[[re.Match], Target | Skip]]]) -> Rule:
-    """A rule from (regex, match -> Target|Skip) pairs; the first full match wins."""
+def regex_decide(table: list[tuple[str, Callable[[re.Match], Target | Skip]]]) -> Decide:
+    """A ``Decide`` from (regex, match -> Target|Skip) pairs; the first full match wins."""
     compiled = [(re.compile(p), f) for p, f in table]
 
-    def rule(key: str) -> Target | Skip | None:
+    def decide(key: str) -> Target | Skip | None:
         for regex, fn in compiled:
             m = regex.fullmatch(key)
             if m:
                 return fn(m)
         return None
 
-    return rule
+    return decide
+
+
+# ---- declarative rows: (source key, target path, transform kind) ----------------------------------------------
+
+Kind = Literal["copy", "linear", "conv", "qkv", "qkv_bias", "attn_out"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """Fill target leaf ``dst`` (a param path) from source key ``src`` with transform ``kind``."""
+
+    src: str
+    dst: tuple[str | int, ...]
+    kind: Kind = "copy"
+
+
+def source_shape(kind: Kind, target: tuple[int, ...]) -> tuple[int, ...]:
+    """The torch shape a source tensor must have to become a target leaf of shape ``target``."""
+    if kind == "copy":
+        return target
+    if kind == "linear":  # (in, out) <- (out, in)
+        return (target[1], target[0])
+    if kind == "conv":  # (kh, kw, in, out) <- (out, in, kh, kw)
+        return (target[3], target[2], target[0], target[1])
+    if kind == "qkv":  # (D, 3, N, H) <- (3*N*H, D)
+        return (target[1] * target[2] * target[3], target[0])
+    if kind == "qkv_bias":  # (3, N, H) <- (3*N*H,)
+        return (math.prod(target),)
+    if kind == "attn_out":  # (N, H, D) <- (D, N*H)
+        return (target[2], target[0] * target[1])
+    raise ValueError(f"unknown rule kind {kind!r}")
+
+
+def apply_kind(kind: Kind, x: np.ndarray, target: tuple[int, ...]) -> np.ndarray:
+    """A torch tensor ``x`` -> the target leaf of shape ``target`` by transform ``kind`` (float32, contiguous)."""
+    if kind == "copy":
+        y = x
+    elif kind == "linear":
+        y = x.T
+    elif kind == "conv":
+        y = x.transpose(2, 3, 1, 0)
+    elif kind in ("qkv", "attn_out"):
+        y = x.T.reshape(target)
+    elif kind == "qkv_bias":
+        y = x.reshape(target)
+    else:
+        raise ValueError(f"unknown rule kind {kind!r}")
+    return np.ascontiguousarray(y, dtype=np.float32)
+
+
+@dataclasses.dataclass
+class ConversionResult:
+    """Converted params plus the completeness bookkeeping."""
+
+    params: dict
+    used: list[str]
+    skipped: list[str]
+
+
+def convert_by_rules(
+    source: Mapping[str, np.ndarray],
+    rules: Iterable[Rule],
+    target: Mapping,
+    *,
+    where: str,
+    skip: Sequence[str] = (),
+) -> ConversionResult:
+    """Apply ``rules`` to ``source`` to fill every leaf of ``target`` (a pure dict of shapes) once.
+
+    ``skip`` lists regexes of source keys that are allowed to remain unused (reported as skipped). The
+    completeness rule is :func:`convert_tree`'s; this adds the declarative rows, the missing-key check (a rule's
+    source key must exist) and the source-shape check per kind.
+    """
+    rules = list(rules)
+    flat_target = traverse_util.flatten_dict(dict(target))
+    by_str = {path_str(p): p for p in flat_target}
+    table: dict[str, Target] = {}
+    for rule in rules:
+        dst_s = path_str(rule.dst)
+        if dst_s not in by_str:
+            raise ConversionError(
+                f"{where}: rule for {rule.src!r} targets {dst_s}, which the model does not have"
+            )
+        tshape = tuple(int(s) for s in flat_target[by_str[dst_s]].shape)
+        if rule.src not in source:
+            raise ConversionError(
+                f"{where}: missing key {rule.src!r} (needed for {dst_s}, shape {source_shape(rule.kind, tshape)})"
+            )
+        if rule.src in table:
+            raise ConversionError(
+                f"{where}: two rules read {rule.src!r} ({path_str(table[rule.src].path)} and {dst_s})"
+            )
+        table[rule.src] = Target(by_str[dst_s], _checked_transform(rule, tshape, dst_s, where))
+    skip_res = [re.compile(s) for s in skip]
+
+    def decide(key: str) -> Target | Skip | None:
+        if key in table:
+            return table[key]
+        if any(r.fullmatch(key) for r in skip_res):
+            return Skip("matches the skip list")
+        return None
+
+    flat, report = convert_tree(dict(source), flat_target, decide, where=where)
+    return ConversionResult(
+        traverse_util.unflatten_dict(flat), [r.src for r in rules], sorted(report.skipped)
+    )
+
+
+def _checked_transform(rule: Rule, tshape: tuple[int, ...], dst_s: str, where: str):
+    """The value transform of one rule, checking the source tensor's dtype and (torch) shape first."""
+
+    def transform(x: np.ndarray) -> np.ndarray:
+        expected = source_shape(rule.kind, tshape)
+        if tuple(x.shape) != expected:
+            raise ConversionError(
+                f"{where}: key {rule.src!r}: expected shape {expected}, found {tuple(x.shape)} (for {dst_s})"
+            )
+        if not np.issubdtype(x.dtype, np.floating) and x.dtype.name != "bfloat16":
+            raise ConversionError(f"{where}: key {rule.src!r}: expected a float tensor, found {x.dtype}")
+        return apply_kind(rule.kind, x.astype(np.float32), tshape)
+
+    return transform

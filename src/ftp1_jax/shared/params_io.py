@@ -67,9 +67,11 @@ def load_params(path: str | pathlib.Path) -> dict:
 
 
 def save_params(path: str | pathlib.Path, pure: dict) -> None:
-    """Write ``{"params": pure}`` as an Orbax PyTree checkpoint at ``path`` (atomic: tmp dir + rename by Orbax)."""
+    """Write ``{"params": pure}`` as an Orbax PyTree checkpoint at ``path`` (atomic: tmp dir + rename by Orbax).
+
+    Leaves become numpy arrays and keys strings (``flatten``), as ``load_params`` reads them back."""
     path = pathlib.Path(path).resolve()
-    arrays = jax.tree.map(np.asarray, pure)
+    arrays = unflatten({p: np.asarray(v) for p, v in flatten(pure).items()})
     ckptr = ocp.PyTreeCheckpointer()
     ckptr.save(path, {"params": arrays})
     ckptr.wait_until_finished() if hasattr(ckptr, "wait_until_finished") else None
