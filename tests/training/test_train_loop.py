@@ -326,33 +326,3 @@ def test_crc32c_known_values_and_progress_bar():
     line = bar.render(25, "loss 1.0")
     assert line == "[##........] 25/100 00:30<01:30 loss 1.0"
     assert _progress.format_seconds(3725) == "1:02:05"
-
-
-def test_stack_device_batches_fills_absent_sensors_with_flags():
-    from ftp1_jax.training import data_iface as _data
-
-    sensors = {"gel": {"tactile/gel": ((2, 3), np.float32), "tactile_area/gel": ((2,), np.int32)}}
-    dev0 = {
-        "domain_id": np.zeros(2, np.int32),
-        "state": np.ones((2, 4)),
-        "tactile/gel": np.full((2, 2, 3), 7.0),
-        "tactile_area/gel": np.ones((2, 2), np.int32),
-        "prompt": np.array(["a", "b"]),
-    }
-    dev1 = {"domain_id": np.ones(2, np.int32), "state": np.zeros((2, 4))}
-    out = _data.stack_device_batches([dev0, dev1], sensors, drop=("prompt",))
-    assert sorted(out) == ["domain_id", "state", "tactile/gel", "tactile_area/gel", "tactile_present/gel"]
-    assert out["tactile_present/gel"].tolist() == [True, True, False, False]
-    assert (
-        out["tactile/gel"].dtype == np.float32
-        and (out["tactile/gel"][:2] == 7).all()
-        and not out["tactile/gel"][2:].any()
-    )
-    with pytest.raises(ValueError, match=r"device batch 1 has keys \['prompt'\]"):
-        _data.stack_device_batches([dev0, dev1], sensors)
-    with pytest.raises(
-        ValueError, match=r"sensor 'gel' has \['tactile/gel'\] but lacks \['tactile_area/gel'\]"
-    ):
-        _data.stack_device_batches([{**dev1, "tactile/gel": np.zeros((2, 2, 3))}], sensors, drop=("prompt",))
-    with pytest.raises(ValueError, match=r"'tactile/gel' has shape \(2, 3, 3\), expected \(2, 2, 3\)"):
-        _data.stack_device_batches([{**dev0, "tactile/gel": np.zeros((2, 3, 3))}], sensors, drop=("prompt",))

@@ -14,7 +14,6 @@ as `skipped_samples` in metrics.jsonl).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Collection
 from collections.abc import Mapping
 from collections.abc import Sequence
 from typing import Any
@@ -61,66 +60,6 @@ def check_batch(batch: Mapping[str, np.ndarray], layout: BatchLayout, step: int)
             f"step {step}: local devices {mixed.tolist()} got rows from several domains {dom[mixed[0]].tolist()}; each device's rows must share one domain"
         )
     return dom[:, 0]
-
-
-def stack_device_batches(
-    batches: Sequence[Mapping[str, np.ndarray]],
-    sensors: Mapping[str, Mapping[str, tuple[tuple[int, ...], Any]]],
-    *,
-    drop: Collection[str] = (),
-) -> dict[str, np.ndarray]:
-    """Per-device batches (one domain each, possibly different key sets) -> one dict in the trainer's layout.
-
-    `sensors`: sensor key -> {batch key: (row shape, dtype)} of every array that sensor brings, e.g.
-    {"GelSight_image_224_224_3": {"tactile/GelSight_image_224_224_3": ((1, 2, 224, 224, 3), np.float32),
-    "tactile_area/GelSight_image_224_224_3": ((2,), np.int32)}}. A device batch carrying none of a sensor's
-    arrays gets zeros for them and `tactile_present/<key>` False, so every device has the same keys; one
-    carrying them gets `tactile_present/<key>` True (ANDed with its own flag, if it has one). A partial set
-    of a sensor's arrays is an error. Keys in `drop` (e.g. raw strings) are removed; every other key must be
-    in every device batch with the same row shape. Rows are concatenated in device order."""
-    if not batches:
-        raise ValueError("stack_device_batches: no device batches")
-    owned = {k: s for s, arrays in sensors.items() for k in arrays}
-    filled = []
-    for d, batch in enumerate(batches):
-        out = {k: np.asarray(v) for k, v in batch.items() if k not in drop and k not in owned}
-        rows = int(np.shape(batch["domain_id"])[0]) if "domain_id" in batch else None
-        if rows is None:
-            raise KeyError(f"device batch {d} has no 'domain_id' (keys: {sorted(batch)})")
-        for sensor, arrays in sensors.items():
-            have = [k for k in arrays if k in batch]
-            flag = f"tactile_present/{sensor}"
-            if have and len(have) != len(arrays):
-                raise ValueError(
-                    f"device batch {d}: sensor {sensor!r} has {have} but lacks {sorted(set(arrays) - set(have))}"
-                )
-            for key, (shape, dtype) in arrays.items():
-                if have:
-                    value = np.asarray(batch[key])
-                    if value.shape != (rows, *shape):
-                        raise ValueError(
-                            f"device batch {d}: {key!r} has shape {value.shape}, expected {(rows, *shape)}"
-                        )
-                    out[key] = value.astype(dtype, copy=False)
-                else:
-                    out[key] = np.zeros((rows, *shape), dtype)
-            own = np.asarray(batch[flag], bool) if flag in batch else np.ones(rows, bool)
-            out[flag] = own & bool(have)
-        filled.append(out)
-    keys = set(filled[0])
-    for d, out in enumerate(filled[1:], start=1):
-        if set(out) != keys:
-            raise ValueError(
-                f"device batch {d} has keys {sorted(set(out) ^ keys)} that device batch 0 does not share; "
-                "declare them as a sensor's arrays or pass them in drop"
-            )
-    result = {}
-    for key in sorted(keys):
-        shapes = {np.shape(out[key])[1:] for out in filled}
-        if len(shapes) > 1:
-            raise ValueError(f"{key!r} has different row shapes across devices: {sorted(shapes)}")
-        result[key] = np.concatenate([out[key] for out in filled])
-    return result
 
 
 def check_finite(
