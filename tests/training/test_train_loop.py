@@ -313,16 +313,3 @@ def test_batch_layout_errors_name_the_problem():
         _data.check_batch({**good, "x": np.zeros((3, 3))}, layout, 5)
     with pytest.raises(KeyError, match="no 'domain_id'"):
         _data.check_batch({"x": np.zeros((4, 3))}, layout, 5)
-
-
-def test_crc32c_known_values_and_progress_bar():
-    from ftp1_jax.training import progress as _progress
-    from ftp1_jax.training import tfevents as _tfevents
-
-    assert _tfevents.crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
-    assert _tfevents.crc32c(b"") == 0 and _tfevents.crc32c(bytes(32)) == _crc32c(bytes(32)) == 0x8A9136AA
-    bar = _progress.ProgressBar(start=0, total=100, width=10)
-    bar.t0 -= 30.0  # 30 s for the first 25 steps -> 90 s left
-    line = bar.render(25, "loss 1.0")
-    assert line == "[##........] 25/100 00:30<01:30 loss 1.0"
-    assert _progress.format_seconds(3725) == "1:02:05"

@@ -1,21 +1,24 @@
-"""Per-interval training metrics: averaged on the host, written to metrics.jsonl, TensorBoard, the progress
-bar and (optionally) wandb."""
+"""Per-interval training metrics: averaged on the host, written to metrics.jsonl, TensorBoard (tensorboardX's
+event writer: one event of ``train/...`` scalars per interval), a tqdm progress bar on stderr and (optionally)
+wandb."""
 
 from __future__ import annotations
 
 import json
 import os
 import pathlib
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import tqdm
 
-from ftp1_jax.training import progress as _progress
-from ftp1_jax.training import tfevents as _tfevents
 from ftp1_jax.training.config import LoggingConfig
+
+TB_FLUSH_SECS = 10
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -56,8 +59,20 @@ class MetricsLogger:
         self.run_dir = pathlib.Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl = (self.run_dir / "metrics.jsonl").open("a")
-        self.tb = _tfevents.EventWriter(self.run_dir / "tensorboard") if cfg.tensorboard else None
-        self.bar = _progress.ProgressBar(start, total) if cfg.progress_bar else None
+        self.tb = None
+        if cfg.tensorboard:
+            # Imported here: tensorboardX's import (google-cloud-storage included) takes about 1 s.
+            import tensorboardX
+
+            # It writes on its own thread: what is queued reaches the file within TB_FLUSH_SECS and at close().
+            self.tb = tensorboardX.FileWriter(str(self.run_dir / "tensorboard"), flush_secs=TB_FLUSH_SECS)
+        self.bar = (
+            tqdm.tqdm(
+                total=total, initial=start, file=sys.stderr, unit="step", mininterval=0, dynamic_ncols=True
+            )
+            if cfg.progress_bar
+            else None
+        )
         self.wandb = None
         if cfg.wandb:
             try:
@@ -118,15 +133,16 @@ class MetricsLogger:
         }
         scalars.update({f"train/domain_loss/{k}": v for k, v in record["domain_loss"].items()})
         scalars.update({f"train/{k}": float(v) for k, v in (extra or {}).items()})
-        if self.tb is not None:
-            self.tb.scalars(step, scalars)
+        self._write_scalars(step, scalars)
         if self.wandb is not None:
             self.wandb.log(scalars, step=step)
         if self.bar is not None:
-            self.bar.update(
-                step,
-                f"loss {record['loss']:.4f} gnorm {record['grad_norm']:.3f} lr {record['lr']:.2e} {record['samples_per_sec']:.1f} samples/s",
+            self.bar.set_postfix_str(
+                f"loss {record['loss']:.4f} gnorm {record['grad_norm']:.3f} lr {record['lr']:.2e} "
+                f"{record['samples_per_sec']:.1f} samples/s",
+                refresh=False,
             )
+            self.bar.update(step - self.bar.n)
         self._reset()
         return record
 
@@ -137,11 +153,19 @@ class MetricsLogger:
         self.jsonl.write(json.dumps(record) + "\n")
         self.jsonl.flush()
         scalars = {f"eval/{task}/success_rate": float(r["success_rate"]) for task, r in results.items()}
-        if self.tb is not None:
-            self.tb.scalars(step, scalars)
+        self._write_scalars(step, scalars)
         if self.wandb is not None:
             self.wandb.log(scalars, step=step)
         return record
+
+    def _write_scalars(self, step: int, scalars: dict[str, float]) -> None:
+        """One TensorBoard event at ``step`` holding every scalar (tag -> simple value)."""
+        if self.tb is None:
+            return
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        summary = Summary(value=[Summary.Value(tag=tag, simple_value=float(v)) for tag, v in scalars.items()])
+        self.tb.add_summary(summary, global_step=step)
 
     def close(self) -> None:
         self.jsonl.close()
