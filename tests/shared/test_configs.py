@@ -29,7 +29,7 @@ def test_packaged_configs_are_the_repository_configs(monkeypatch):
     assert (configs.config_dir("models") / "pi05_base.toml").is_file()
     assert "pi05_base" in model_config.model_config_names()
     assert "ftp1_toy" in train_config.available_configs()
-    assert "sim" in robots.robot_names()
+    assert robots.get_robot_layout("sim").name == "sim"
 
 
 def test_every_config_file_is_shipped_as_package_data():
@@ -61,7 +61,7 @@ def test_override_folder_replaces_the_kinds_it_has(tmp_path, monkeypatch):
     assert mixture.load_mixture("mine")["sources"][0]["name"] == "A"
     # robots/ is not in the override folder: the packaged layouts stay
     assert configs.config_dir("robots") == configs.packaged_config_root() / "robots"
-    assert "sim" in robots.robot_names()
+    assert robots.get_robot_layout("sim").name == "sim"
 
 
 def test_bad_override_and_kind_are_clear_errors(tmp_path, monkeypatch):

@@ -60,11 +60,3 @@ def test_rule_errors_name_the_parameter():
         _sharding.param_specs(SHAPES, mesh, ShardingConfig(fsdp=8, param_rules=(("^llm/", "replicated"),)))
     with pytest.raises(ValueError, match=r"sharding\.fsdp=3"):
         _sharding.make_mesh(ShardingConfig(fsdp=3))
-
-
-def test_activation_constraint_in_jit_and_noop_without_mesh():
-    mesh = _sharding.make_mesh(ShardingConfig(fsdp=2))
-    x = np.arange(16.0, dtype=np.float32).reshape(8, 2)
-    y = jax.jit(lambda a: _sharding.constrain(a * 2, P(_sharding.BATCH_AXES), mesh))(x)
-    assert y.sharding.spec == P(("data", "fsdp")) and np.array_equal(np.asarray(y), x * 2)
-    assert _sharding.constrain(x, P("data"), None) is x

@@ -209,19 +209,3 @@ def resolve_domains(cfg: DataConfig, *, expand: bool = True) -> list[DomainConfi
     else:
         raise ValueError("DataConfig names no domains: set mixture, dataset_config or domains")
     return expand_copies(doms) if expand else doms
-
-
-def mixture_percentages(domains: Sequence[DomainConfig]) -> dict[str, float]:
-    """Expected share (%) of samples per norm domain for expanded entries (entry lengths from disk)."""
-    from ftp1_jax.data.source import list_zarr_files
-
-    counts: dict[str, float] = {}
-    for d in domains:
-        n = 0
-        for f in list_zarr_files(d.path):
-            r = ZarrEpisodeReader(f)
-            k = int(r.num_episodes * d.use_trajectory_ratio)
-            n += int(r.episode_ends[k - 1]) if k else 0
-        counts[d.norm_domain] = counts.get(d.norm_domain, 0) + n
-    total = sum(counts.values()) or 1
-    return {k: 100.0 * v / total for k, v in counts.items()}

@@ -83,23 +83,6 @@ def model_from_params(cfg: ModelConfig, params: Mapping, *, dtype=None) -> nnx.M
     return module_from_params(lambda: cfg.create(nnx.Rngs(0)), params, dtype=dtype)
 
 
-def randomize_constant_params(model: nnx.Module, seed: int = 0, scale: float = 0.1) -> nnx.Module:
-    """Give every constant-initialised parameter (zeros, ones: norms, biases, adaRMS) a random offset, in place.
-
-    Fresh models have silent paths (zero-initialised adaRMS gates switch the action expert's residual branches off);
-    tests and benchmarks that want every path numerically alive use this, as the reference fixtures did.
-    """
-    state = nnx.state(model, nnx.Param)
-    leaves, treedef = jax.tree.flatten(state)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    new = [
-        x + scale * jax.random.normal(k, x.shape, x.dtype) if float(jnp.std(x)) < 1e-6 else x
-        for x, k in zip(leaves, keys)
-    ]
-    nnx.update(model, jax.tree.unflatten(treedef, new))
-    return model
-
-
 def create_model(cfg: ModelConfig, seed: int = 0) -> nnx.Module:
     """Build a freshly initialised model with one jitted init (eager NNX init of many small arrays is slow on CPU)."""
     graphdef, _ = nnx.split(abstract_model(cfg))

@@ -20,9 +20,6 @@ from typing import runtime_checkable
 
 import numpy as np
 
-FREE_DIM = None
-"""Marker for a dimension of any size in ``ArraySpec.shape`` (e.g. image height and width)."""
-
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class ArraySpec:

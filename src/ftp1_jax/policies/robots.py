@@ -30,7 +30,6 @@ import numpy as np
 from ftp1_jax.embodiment import unified
 from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
-from ftp1_jax.shared.presets import preset_names
 
 UNIFIED_DIM = unified.ACTION_DIM
 
@@ -179,11 +178,6 @@ def expand_dims(values: Any, where: str) -> tuple[int, ...]:
 
 IDENTITY = RobotLayout("identity")
 """The unified layout itself: state and actions are 120-D unified vectors, nothing relative."""
-
-
-def robot_names() -> list[str]:
-    """Names of the layouts in ``configs/robots/`` (plus ``identity``)."""
-    return sorted({"identity", *preset_names(config_dir("robots"))})
 
 
 def get_robot_layout(name: str | RobotLayout | Mapping[str, Any] | None) -> RobotLayout:

@@ -127,11 +127,3 @@ def unsharded_fraction(params: Mapping[str, Any], specs: Mapping[str, Any]) -> f
         if all(a is None for a in flat_s[k])
     )
     return whole / max(total, 1)
-
-
-def constrain(x: jax.Array, spec: P, mesh: Mesh | None) -> jax.Array:
-    """Activation sharding constraint for GSPMD (jit) code; a no-op when `mesh` is None, which is how the
-    shard_map domain step calls the model (its axes are manual there and each device holds local data)."""
-    if mesh is None:
-        return x
-    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
