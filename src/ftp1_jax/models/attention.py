@@ -17,10 +17,14 @@ sees itself, and the prefix never sees it:
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from ftp1_jax.shared import array_typing as at
 
 
 @struct.dataclass
@@ -32,7 +36,10 @@ class Segment:
     blocks: tuple[int, ...] = struct.field(pytree_node=False)
 
     @classmethod
-    def create(cls, tokens: jax.Array, valid: jax.Array, blocks) -> Segment:
+    @at.typecheck
+    def create(
+        cls, tokens: at.Float[at.Array, "b t d"], valid: at.Bool[at.Array, "b t"], blocks: Any
+    ) -> Segment:
         """Build a segment, checking that tokens [B, T, D], valid [B, T] and blocks [T] agree."""
         blocks = tuple(int(b) for b in np.asarray(blocks).reshape(-1))
         if tokens.shape[:2] != valid.shape or len(blocks) != tokens.shape[1]:
@@ -65,13 +72,14 @@ def causal_block_table(num_blocks: int) -> np.ndarray:
     return np.tril(np.ones((num_blocks, num_blocks), dtype=bool))
 
 
+@at.typecheck
 def make_attention_mask(
-    q_blocks,
-    k_blocks,
-    q_valid: jax.Array,
-    k_valid: jax.Array,
-    table: np.ndarray,
-) -> jax.Array:
+    q_blocks: Any,
+    k_blocks: Any,
+    q_valid: at.Bool[at.Array, "b t"],
+    k_valid: at.Bool[at.Array, "b s"],
+    table: at.Bool[np.ndarray, "nb nb2"],
+) -> at.Bool[at.Array, "b t s"]:
     """Boolean attention mask [B, T, S] from block ids (q [T], k [S]), validity (q [B, T], k [B, S]) and a table."""
     q_blocks = np.asarray(q_blocks)
     k_blocks = np.asarray(k_blocks)
@@ -82,7 +90,10 @@ def make_attention_mask(
     return allowed[None] & q_valid[:, :, None] & k_valid[:, None, :]
 
 
-def positions_from_valid(valid: jax.Array, offset: jax.Array | int = 0) -> jax.Array:
+@at.typecheck
+def positions_from_valid(
+    valid: at.Bool[at.Array, "b t"], offset: at.Int[at.Array, " b"] | int = 0
+) -> at.Int[at.Array, "b t"]:
     """RoPE positions: cumulative count of valid tokens minus one (plus ``offset`` [B] or scalar). [B, T] int32."""
     offset = jnp.asarray(offset)
     if offset.ndim == 1:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import einops
 import jax
@@ -24,6 +25,7 @@ from flax import nnx
 from ftp1_jax.models import lora as lora_lib
 from ftp1_jax.models.stacked import make_stacked
 from ftp1_jax.models.stacked import scan_stacked
+from ftp1_jax.shared import array_typing as at
 
 PALIGEMMA_VOCAB_SIZE = 257_152
 BIG_NEG = -2.3819763e38  # masked logit value used by openpi / gemma
@@ -142,15 +144,21 @@ class RMSNorm(nnx.Module):
         else:
             self.scale = nnx.Param(jnp.zeros((width,), jnp.float32))
 
-    def modulate(self, cond: jax.Array, dtype) -> jax.Array:
+    @at.typecheck
+    def modulate(self, cond: at.Float[at.Array, "*e c"], dtype: Any) -> at.Float[at.Array, "*e m"]:
         """The adaptive norm's (scale | shift | gate) in ``dtype``: cond [..., C] -> [..., 3·D]."""
         kernel = self.modulation.kernel[...].astype(dtype)
         bias = self.modulation.bias[...].astype(dtype)
         return cond.astype(dtype) @ kernel + bias
 
+    @at.typecheck
     def __call__(
-        self, x: jax.Array, cond: jax.Array | None, *, modulation: jax.Array | None = None
-    ) -> tuple[jax.Array, jax.Array | None]:
+        self,
+        x: at.Float[at.Array, "b t d"],
+        cond: at.Float[at.Array, "b c"] | None,
+        *,
+        modulation: at.Float[at.Array, "b m"] | None = None,
+    ) -> tuple[at.Float[at.Array, "b t d"], at.Float[at.Array, "b 1 d"] | None]:
         """x: [B, T, D]; cond: [B, C] or None. Returns (normed [B, T, D] in x.dtype, gate [B, 1, D] or None).
 
         ``modulation`` [B, 3·D]: this norm's ``modulate(cond, x.dtype)`` computed beforehand (then ``cond`` is unused).
@@ -199,7 +207,8 @@ class FeedForward(nnx.Module):
                 "linear", (hidden, width), lora_linear, rngs
             )
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    @at.typecheck
+    def __call__(self, x: at.Float[at.Array, "b t d"]) -> at.Float[at.Array, "b t d"]:
         """x: [B, T, D] -> [B, T, D]."""
         w = self.gating_einsum[...].astype(x.dtype)
         gate, up = jnp.dot(x, w[0]), jnp.dot(x, w[1])
@@ -258,7 +267,10 @@ class ExpertLayer(nnx.Module):
         )
 
 
-def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
+@at.typecheck
+def apply_rope(
+    x: at.Float[at.Array, "b t n hd"], positions: at.Int[at.Array, "b t"], max_wavelength: float = 10_000.0
+) -> at.Float[at.Array, "b t n hd"]:
     """RoPE with split halves. x: [B, T, N, H]; positions: [B, T] int. Computed in float32, returned in x.dtype."""
     freq_exponents = (2.0 / x.shape[-1]) * jnp.arange(x.shape[-1] // 2, dtype=jnp.float32)
     timescale = max_wavelength**freq_exponents
@@ -269,7 +281,13 @@ def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_00
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
-def attention_weights_einsum(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array) -> jax.Array:
+@at.typecheck
+def attention_weights_einsum(
+    q: at.Float[at.Array, "b t n hd"],
+    k: at.Float[at.Array, "b s k hd"],
+    v: at.Float[at.Array, "b s k hd"],
+    mask: at.Bool[at.Array, "b t s"],
+) -> at.Float[at.Array, "b t n hd"]:
     """Grouped-query attention as openpi computes it (fp32 logits, big-negative masking, fp32 softmax).
 
     q: [B, T, N, H] (already scaled); k, v: [B, S, K, H]; mask: [B, T, S] bool. Returns [B, T, N, H].
@@ -286,9 +304,14 @@ def attention_weights_einsum(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax
 ATTENTION_IMPLS = ("einsum", "xla", "cudnn")
 
 
+@at.typecheck
 def attention_fused(
-    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, implementation: str
-) -> jax.Array:
+    q: at.Float[at.Array, "b t n hd"],
+    k: at.Float[at.Array, "b s k hd"],
+    v: at.Float[at.Array, "b s k hd"],
+    mask: at.Bool[at.Array, "b t s"],
+    implementation: str,
+) -> at.Float[at.Array, "b t n hd"]:
     """The same attention through ``jax.nn.dot_product_attention`` (``xla`` or the fused ``cudnn`` kernel).
 
     q [B, T, N, H] (already scaled), k/v [B, S, K, H], mask [B, T, S]. Query rows with no visible key (padding) are
@@ -313,15 +336,19 @@ class Block(nnx.Module):
         self.head_dim = experts[0].config.head_dim
         self.experts = nnx.Dict({e.name: ExpertLayer(e, rngs=rngs) for e in experts})
 
+    @at.typecheck
     def __call__(
         self,
-        xs: Sequence[jax.Array | None],
-        positions: jax.Array,
-        mask: jax.Array,
-        conds: Sequence[jax.Array | None],
-        kv_cache: tuple[jax.Array, jax.Array] | None,
-        modulations: Sequence[jax.Array | None] | None = None,
-    ) -> tuple[list[jax.Array | None], tuple[jax.Array, jax.Array]]:
+        xs: Sequence[at.Float[at.Array, "b _ _"] | None],
+        positions: at.Int[at.Array, "b t"],
+        mask: at.Bool[at.Array, "b t s"],
+        conds: Sequence[at.Float[at.Array, "b _"] | None],
+        kv_cache: tuple[at.Float[at.Array, "b c k hd"], at.Float[at.Array, "b c k hd"]] | None,
+        modulations: Sequence[at.Float[at.Array, "b 2 _"] | None] | None = None,
+    ) -> tuple[
+        list[at.Float[at.Array, "b _ _"] | None],
+        tuple[at.Float[at.Array, "b s k hd"], at.Float[at.Array, "b s k hd"]],
+    ]:
         """xs: per expert [B, T_i, D_i] or None; positions [B, T]; mask [B, T, S]; kv_cache ([B, S_c, K, H] x2);
         modulations: per expert None or this layer's precomputed adaRMS modulations [B, 2, 3·D_i] (pre-attention,
         pre-MLP; see ``AdaModulation``), used instead of that expert's condition.
@@ -379,12 +406,14 @@ class Embedder(nnx.Module):
             nnx.initializers.normal()(rngs.params(), (vocab_size, width), jnp.float32)
         )
 
-    def encode(self, tokens: jax.Array) -> jax.Array:
+    @at.typecheck
+    def encode(self, tokens: at.Int[at.Array, "b t"]) -> at.Float[at.Array, "b t d"]:
         """tokens: [B, T] int -> [B, T, D] float32."""
         x = self.input_embedding[...][(tokens,)]
         return x * jnp.sqrt(self.input_embedding.shape[-1]).astype(x.dtype)
 
-    def decode(self, x: jax.Array) -> jax.Array:
+    @at.typecheck
+    def decode(self, x: at.Float[at.Array, "b t d"]) -> at.Float[at.Array, "b t v"]:
         """x: [B, T, D] -> logits [B, T, V]."""
         return jnp.dot(x, self.input_embedding[...].T.astype(x.dtype))
 
@@ -459,11 +488,13 @@ class Transformer(nnx.Module):
     def expert_names(self) -> tuple[str, ...]:
         return tuple(e.name for e in self.specs)
 
-    def embed(self, tokens: jax.Array) -> jax.Array:
+    @at.typecheck
+    def embed(self, tokens: at.Int[at.Array, "b t"]) -> at.Float[at.Array, "b t d"]:
         """tokens: [B, T] int32 -> [B, T, D0] in the compute dtype."""
         return self.embedder.encode(tokens).astype(self.dtype)
 
-    def ada_modulation(self, name: str, cond: jax.Array) -> AdaModulation:
+    @at.typecheck
+    def ada_modulation(self, name: str, cond: at.Float[at.Array, "*e c"]) -> AdaModulation:
         """Expert ``name``'s adaRMS modulations for condition(s) cond [*E, C], in the compute dtype: one matmul per
         norm kind over all layers (what every norm would compute from ``cond``, see ``RMSNorm.modulate``)."""
         spec = next((e for e in self.specs if e.name == name), None)
@@ -487,16 +518,20 @@ class Transformer(nnx.Module):
         final = self.final_norms[name].modulate(cond, self.dtype)
         return AdaModulation(jnp.stack(per_layer, axis=-2), final)
 
+    @at.typecheck
     def __call__(
         self,
-        embedded: Sequence[jax.Array | None],
-        positions: jax.Array,
-        mask: jax.Array,
-        adarms_cond: Sequence[jax.Array | None] | None = None,
+        embedded: Sequence[at.Float[at.Array, "b _ _"] | None],
+        positions: at.Int[at.Array, "b t"],
+        mask: at.Bool[at.Array, "b t s"],
+        adarms_cond: Sequence[at.Float[at.Array, "b _"] | None] | None = None,
         *,
-        kv_cache: KVCache | None = None,
+        kv_cache: tuple[at.Float[at.Array, "l b c k hd"], at.Float[at.Array, "l b c k hd"]] | None = None,
         modulations: Sequence[AdaModulation | None] | None = None,
-    ) -> tuple[list[jax.Array | None], KVCache]:
+    ) -> tuple[
+        list[at.Float[at.Array, "b _ _"] | None],
+        tuple[at.Float[at.Array, "l b s k hd"], at.Float[at.Array, "l b s k hd"]],
+    ]:
         """embedded: per expert [B, T_i, D_i] or None; positions: [B, T]; mask: [B, T, S] with S = cache + T;
         modulations: per expert None or its ``ada_modulation`` (layers [L, B, 2, 3·D], final [B, 3·D]), which
         replaces that expert's ``adarms_cond``.

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ftp1_jax.models.tactile import TactileGroup  # (key, values [B,N,*shape], areas [B,N], present [B])
+from ftp1_jax.shared import array_typing as at
 
 __all__ = ["Observation", "TactileGroup", "preprocess_images", "resize_with_pad"]
 
@@ -32,7 +33,10 @@ class Observation:
         return self.state.shape[0]
 
 
-def resize_with_pad(images: jax.Array, height: int, width: int) -> jax.Array:
+@at.typecheck
+def resize_with_pad(
+    images: at.Num[at.Array, "*b h w c"], height: int, width: int
+) -> at.Num[at.Array, "*b _ _ c"]:
     """Aspect-preserving bilinear resize then pad (as tf.image.resize_with_pad / openpi). [*b, h, w, c] -> [*b, H, W, c].
 
     float images must be in [-1, 1] and are padded with -1; uint8 images are rounded and padded with 0.
@@ -60,9 +64,10 @@ def resize_with_pad(images: jax.Array, height: int, width: int) -> jax.Array:
     return out if batched else out[0]
 
 
+@at.typecheck
 def preprocess_images(
     obs: Observation, image_keys: tuple[str, ...], image_size: int
-) -> tuple[dict[str, jax.Array], dict[str, jax.Array]]:
+) -> tuple[dict[str, at.Float[at.Array, "b _ _ 3"]], dict[str, at.Bool[at.Array, " b"]]]:
     """Select ``image_keys`` in order, resize-with-pad to ``image_size`` where needed, default masks to True."""
     images, masks = {}, {}
     for key in image_keys:

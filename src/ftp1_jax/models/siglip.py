@@ -14,6 +14,7 @@ from flax import nnx
 
 from ftp1_jax.models.stacked import make_stacked
 from ftp1_jax.models.stacked import scan_stacked
+from ftp1_jax.shared import array_typing as at
 
 # Widths/depths/mlp/heads of the big_vision ViT family (Table 2 of arXiv 2106.04560, plus "mu" for tests).
 _VIT_SIZES = {
@@ -73,7 +74,8 @@ class MultiHeadAttention(nnx.Module):
         self.value = _Dense((width, num_heads, head_dim), (num_heads, head_dim), init, rngs=rngs)
         self.out = _Dense((num_heads, head_dim, width), (width,), out_init, rngs=rngs)
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    @at.typecheck
+    def __call__(self, x: at.Float[at.Array, "b t d"]) -> at.Float[at.Array, "b t d"]:
         """x: [B, T, D] -> [B, T, D]."""
         q = self.query("BTD,DNH->BTNH", x)
         k = self.key("BSD,DNH->BSNH", x)
@@ -121,7 +123,8 @@ class EncoderBlock(nnx.Module):
         self.fc1 = nnx.Linear(cfg.width, cfg.mlp_dim, **dense)
         self.fc2 = nnx.Linear(cfg.mlp_dim, cfg.width, **dense)
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    @at.typecheck
+    def __call__(self, x: at.Float[at.Array, "b t d"]) -> at.Float[at.Array, "b t d"]:
         """x: [B, T, D] -> [B, T, D]."""
         x = x + self.attn(self.norm1(x))
         return x + self.fc2(jax.nn.gelu(self.fc1(self.norm2(x))))
@@ -162,7 +165,8 @@ class Siglip(nnx.Module):
             rngs=rngs,
         )
 
-    def __call__(self, images: jax.Array) -> jax.Array:
+    @at.typecheck
+    def __call__(self, images: at.Float[at.Array, "b height width 3"]) -> at.Float[at.Array, "b p d"]:
         """images: [B, H, W, 3] float in [-1, 1] -> [B, P, out_width] in the compute dtype."""
         x = self.patch_embed(images.astype(jnp.float32))
         b, h, w, c = x.shape

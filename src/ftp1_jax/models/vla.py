@@ -10,6 +10,9 @@ Convention (openpi's): t = 1 is noise, t = 0 is data; x_t = t·noise + (1 - t)·
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,9 +24,13 @@ from ftp1_jax.models import siglip
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import preprocess_images
+from ftp1_jax.shared import array_typing as at
 
 
-def posemb_sincos(pos: jax.Array, dim: int, min_period: float, max_period: float) -> jax.Array:
+@at.typecheck
+def posemb_sincos(
+    pos: at.Float[at.Array, " n"], dim: int, min_period: float, max_period: float
+) -> at.Float[at.Array, "n d"]:
     """Sine-cosine embedding of scalar positions. pos: [B] -> [B, dim] (sin half, then cos half)."""
     if dim % 2:
         raise ValueError(f"embedding dim {dim} must be even")
@@ -47,7 +54,8 @@ def euler_times(num_steps: int) -> np.ndarray:
     return times
 
 
-def sample_flow_time(rng: jax.Array, batch_shape: tuple[int, ...]) -> jax.Array:
+@at.typecheck
+def sample_flow_time(rng: at.PRNGKeyArray, batch_shape: tuple[int, ...]) -> at.Float[at.Array, "*batch"]:
     """t ~ Beta(1.5, 1)·0.999 + 0.001 (leans towards t = 1, the noise end). Returns batch_shape float32."""
     return jax.random.beta(rng, 1.5, 1, batch_shape) * 0.999 + 0.001
 
@@ -139,12 +147,16 @@ class VLA(nnx.Module):
         tokens, valid = ftp1_parts.tactile_tokens(self, obs)
         return attention.Segment.create(tokens, valid, np.ones(tokens.shape[1], np.int32))
 
-    def time_embedding(self, timestep: jax.Array) -> jax.Array:
+    @at.typecheck
+    def time_embedding(self, timestep: at.Float[at.Array, "*e"]) -> at.Float[at.Array, "*e w"]:
         """adaRMS variants: swish(time_mlp_out(swish(time_mlp_in(sincos(t))))), timestep [B] -> [B, W_a]."""
         emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
         return nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(emb))))
 
-    def time_condition(self, obs: Observation, timestep: jax.Array) -> jax.Array | None:
+    @at.typecheck
+    def time_condition(
+        self, obs: Observation, timestep: at.Float[at.Array, " b"]
+    ) -> at.Float[at.Array, "b c"] | None:
         """adaRMS condition [B, C]: ``time_embedding(t)``, plus FTP-1's proprioception half."""
         if not self.cfg.uses_adarms:
             return None
@@ -155,7 +167,8 @@ class VLA(nnx.Module):
             cond = ftp1_parts.proprio_condition(self, obs, cond)
         return cond
 
-    def step_modulations(self, obs: Observation, times: jax.Array | np.ndarray) -> gemma.AdaModulation:
+    @at.typecheck
+    def step_modulations(self, obs: Observation, times: at.Float[at.AnyArray, " s"]) -> gemma.AdaModulation:
         """adaRMS variants: the action expert's modulations for every sampler time at once, times [S] ->
         ``AdaModulation`` (layers [L, S, B, 2, 3·D_a], final [S, B, 3·D_a]); ``.index(i)`` is step i's.
 
@@ -182,9 +195,10 @@ class VLA(nnx.Module):
         blocks = np.full(ah, self.suffix_first_block, np.int32)
         return attention.Segment.create(self.action_in_proj(noisy_actions), jnp.ones((b, ah), bool), blocks)
 
+    @at.typecheck
     def embed_suffix(
-        self, obs: Observation, noisy_actions: jax.Array, timestep: jax.Array
-    ) -> tuple[attention.Segment, jax.Array | None]:
+        self, obs: Observation, noisy_actions: at.Float[at.Array, "b h a"], timestep: at.Float[at.Array, " b"]
+    ) -> tuple[attention.Segment, at.Float[at.Array, "b c"] | None]:
         """noisy_actions [B, AH, AD], timestep [B] -> (suffix segment, adaRMS condition [B, C] or None)."""
         if self.cfg.uses_adarms:
             return self._action_segment(noisy_actions), self.time_condition(obs, timestep)
@@ -210,7 +224,10 @@ class VLA(nnx.Module):
     def _conds(self, cond: jax.Array | None) -> list[jax.Array | None]:
         return [cond if n == "action" else None for n in self.expert_names]
 
-    def velocity_full(self, obs: Observation, x_t: jax.Array, timestep: jax.Array) -> jax.Array:
+    @at.typecheck
+    def velocity_full(
+        self, obs: Observation, x_t: at.Float[at.Array, "b h a"], timestep: at.Float[at.Array, " b"]
+    ) -> at.Float[at.Array, "b h a"]:
         """One joint forward pass over [prefix | tactile | suffix]. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD]."""
         prefix = self.embed_prefix(obs)
         tactile = self.embed_tactile(obs)
@@ -236,16 +253,17 @@ class VLA(nnx.Module):
         _, kv_cache = self.llm(self._streams(prefix, tactile, None), positions, mask)
         return kv_cache, cached
 
+    @at.typecheck
     def velocity_cached(
         self,
         obs: Observation,
         kv_cache: gemma.KVCache,
         cached: attention.Segment,
-        x_t: jax.Array,
-        timestep: jax.Array | None,
+        x_t: at.Float[at.Array, "b h a"],
+        timestep: at.Float[at.Array, " b"] | None,
         *,
         modulation: gemma.AdaModulation | None = None,
-    ) -> jax.Array:
+    ) -> at.Float[at.Array, "b h a"]:
         """Action-expert-only pass against the cached prefix/tactile keys. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD].
 
         ``modulation`` (adaRMS variants): this step's precomputed ``step_modulations(...).index(i)``; then ``timestep``
@@ -280,21 +298,34 @@ class VLA(nnx.Module):
         return self.action_out_proj(outs[-1][:, -self.action_horizon :]).astype(jnp.float32)
 
     # --- training and sampling -------------------------------------------------------------------------------------
-    def flow_loss(self, obs: Observation, actions: jax.Array, noise: jax.Array, time: jax.Array) -> jax.Array:
+    @at.typecheck
+    def flow_loss(
+        self,
+        obs: Observation,
+        actions: at.Float[at.Array, "b h a"],
+        noise: at.Float[at.Array, "b h a"],
+        time: at.Float[at.Array, " b"],
+    ) -> at.Float[at.Array, "b h a"]:
         """Per-element squared error (v - u)² [B, AH, AD] for given noise [B, AH, AD] and time [B]."""
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         v_t = self.velocity_full(obs, x_t, time)
         return jnp.square(v_t - (noise - actions))
 
-    def per_step_loss(self, rng: jax.Array, obs: Observation, actions: jax.Array) -> jax.Array:
+    @at.typecheck
+    def per_step_loss(
+        self, rng: at.PRNGKeyArray, obs: Observation, actions: at.Float[at.Array, "b h a"]
+    ) -> at.Float[at.Array, "b h"]:
         """openpi's ``compute_loss``: noise and t drawn from ``rng``; per-step loss mean((v - u)², -1), [B, AH]."""
         _, noise_rng, time_rng = jax.random.split(rng, 3)
         noise = jax.random.normal(noise_rng, actions.shape)
         time = sample_flow_time(time_rng, actions.shape[:-2])
         return jnp.mean(self.flow_loss(obs, actions, noise, time), axis=-1)
 
-    def compute_loss(self, rng: jax.Array, batch: dict, *, train: bool = False) -> jax.Array:
+    @at.typecheck
+    def compute_loss(
+        self, rng: at.PRNGKeyArray, batch: Mapping[str, Any], *, train: bool = False
+    ) -> at.Float[at.Array, ""]:
         """The training contract: FTP-1's masked loss of one trainer batch dict (see ``models/batch.py``).
 
         rng: a key or raw uint32[2] key data. There is no augmentation or dropout in the model, so ``train`` only
@@ -305,26 +336,32 @@ class VLA(nnx.Module):
 
         return batch_loss(self, rng, batch)
 
+    @at.typecheck
     def masked_loss(
-        self, rng: jax.Array, obs: Observation, actions: jax.Array, action_mask: jax.Array
-    ) -> jax.Array:
+        self,
+        rng: at.PRNGKeyArray,
+        obs: Observation,
+        actions: at.Float[at.Array, "b h a"],
+        action_mask: at.Shaped[at.Array, "*#mask"],
+    ) -> at.Float[at.Array, ""]:
         """FTP-1's loss: sum((v - u)² · mask) / max(sum(mask), 1) over the batch. action_mask broadcasts to actions."""
         _, noise_rng, time_rng = jax.random.split(rng, 3)
         noise = jax.random.normal(noise_rng, actions.shape)
         time = sample_flow_time(time_rng, actions.shape[:-2])
         return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
 
+    @at.typecheck
     def denoise(
         self,
         obs: Observation,
         kv_cache: gemma.KVCache,
         cached: attention.Segment,
-        noise: jax.Array,
+        noise: at.Float[at.Array, "b h a"],
         *,
         num_steps: int = 10,
         unroll: int | bool = 1,
         precompute: bool = True,
-    ) -> jax.Array:
+    ) -> at.Float[at.Array, "b h a"]:
         """The sampler's step loop against a filled cache (``fill_cache``): ``num_steps`` Euler steps from noise
         [B, AH, AD] at t = 1 to t = 0 at the times of ``euler_times``. Returns x_0 [B, AH, AD] float32.
 
@@ -347,16 +384,17 @@ class VLA(nnx.Module):
 
         return jax.lax.fori_loop(0, len(times), step, noise.astype(jnp.float32), unroll=unroll)
 
+    @at.typecheck
     def sample_actions(
         self,
-        rng: jax.Array,
+        rng: at.PRNGKeyArray | None,
         obs: Observation,
         *,
         num_steps: int = 10,
-        noise: jax.Array | None = None,
+        noise: at.Float[at.Array, "b h a"] | None = None,
         unroll: int | bool = 1,
         precompute: bool = True,
-    ) -> jax.Array:
+    ) -> at.Float[at.Array, "b h a"]:
         """Euler integration from t = 1 (noise) to 0 with the prefix/tactile KV cache: ``fill_cache`` then
         ``denoise`` (which takes ``unroll`` and ``precompute``). noise [B, AH, AD] (default: drawn from rng).
         Returns [B, AH, AD]."""
@@ -369,7 +407,10 @@ class VLA(nnx.Module):
         )
 
 
-def masked_mse(sq_err: jax.Array, mask: jax.Array) -> jax.Array:
+@at.typecheck
+def masked_mse(
+    sq_err: at.Float[at.Array, "*dims"], mask: at.Shaped[at.Array, "*#dims"]
+) -> at.Float[at.Array, ""]:
     """sum(sq_err · mask) / max(sum(mask), 1) with mask broadcast to sq_err's shape. Returns a scalar."""
     mask = jnp.broadcast_to(mask.astype(sq_err.dtype), sq_err.shape)
     return jnp.sum(sq_err * mask) / jnp.maximum(jnp.sum(mask), 1.0)
