@@ -8,9 +8,14 @@ import math
 import numpy as np
 import pytest
 from flax import nnx
+from flax.traverse_util import flatten_dict
 
+from ftp1_jax.conversion import pos_embed
 from ftp1_jax.conversion import t3
+from ftp1_jax.conversion import tree_map
 from ftp1_jax.conversion.torch_pickle import load_state_dict
+from ftp1_jax.models.loading import abstract_params
+from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.tools import parity_t3
 
 OUTPUTS = ("encoder_embed_tokens", "encoder_tokens", "trunk_tokens", "cls_feature", "trunk_global_pool")
@@ -122,13 +127,13 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
         "encoders": {"mini": t3.convert_t3_encoder(enc_sd, num_heads=4)},
         "trunk": t3.convert_t3_trunk(trunk_sd, num_heads=4),
     }
-    flat_back = t3.flatten_pure(back)
-    flat_exp = {tuple(str(k) for k in p): v for p, v in t3.flatten_pure(expected).items()}
+    flat_back = flatten_dict(back)
+    flat_exp = {tuple(str(k) for k in p): v for p, v in flatten_dict(expected).items()}
     assert set(flat_back) == set(flat_exp)
     for p, v in flat_exp.items():
         np.testing.assert_array_equal(np.asarray(flat_back[p]), v)
     # loadable into a fresh module straight from the file's (string-keyed) tree
-    enc = t3.module_from_params(
+    enc = module_from_params(
         lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4).build(rngs=nnx.Rngs(0)),
         back["encoders"]["mini"],
     )
@@ -139,20 +144,22 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
 
 def test_pos_embed_bicubic_matches_torch_rule():
     # torch cubic convolution, A = -0.75: taps at t = 0.5 weigh [-3/32, 19/32, 19/32, -3/32]
-    np.testing.assert_allclose(t3._cubic_weights(np.array([0.5]))[0], [-0.09375, 0.59375, 0.59375, -0.09375])
+    np.testing.assert_allclose(
+        pos_embed.cubic_weights(np.array([0.5]))[0], [-0.09375, 0.59375, 0.59375, -0.09375]
+    )
     rng = np.random.default_rng(0)
     pe = rng.normal(size=(1, 1 + 16, 3)).astype(np.float32)
-    np.testing.assert_array_equal(t3.interpolate_pos_embed(pe, (4, 4)), pe)
-    out = t3.interpolate_pos_embed(pe, (8, 8))
+    np.testing.assert_array_equal(pos_embed.interpolate_pos_embed(pe, (4, 4)), pe)
+    out = pos_embed.interpolate_pos_embed(pe, (8, 8))
     assert out.shape == (1, 65, 3)
     np.testing.assert_array_equal(out[:, 0], pe[:, 0])  # CLS row untouched
     grid = pe[0, 1:].reshape(4, 4, 3).astype(np.float64)
     # output (5, 6) -> source (2.25, 2.75): rows 1..4 (clamped to 3) x cols 1..4 (clamped to 3)
-    wy, wx = t3._cubic_weights(np.array([0.25, 0.75]))
+    wy, wx = pos_embed.cubic_weights(np.array([0.25, 0.75]))
     rows, cols = np.clip(np.arange(1, 5), 0, 3), np.clip(np.arange(1, 5), 0, 3)
     expected = np.einsum("i,j,ijd->d", wy, wx, grid[rows][:, cols])
     np.testing.assert_allclose(out[0, 1 + 5 * 8 + 6], expected, rtol=1e-6)
-    const = t3.interpolate_pos_embed(np.ones((1, 17, 2), np.float32), (6, 6))
+    const = pos_embed.interpolate_pos_embed(np.ones((1, 17, 2), np.float32), (6, 6))
     np.testing.assert_allclose(const, 1.0, rtol=1e-6)
 
 
@@ -160,7 +167,7 @@ def test_t3_encoder_at_other_image_size(state_dicts):
     enc_sd, _ = state_dicts
     params = t3.convert_t3_encoder(enc_sd, num_heads=4, img_size=(112, 112))
     assert params["pos_embed"].shape == (1, 1 + 49, 64)
-    enc = t3.module_from_params(
+    enc = module_from_params(
         lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4, img_size=(112, 112)).build(rngs=nnx.Rngs(0)),
         params,
     )
@@ -179,9 +186,11 @@ def test_full_size_t3_medium_key_set_is_exactly_covered(shared_reference):
         ("encoder", enc_geo, t3.t3_encoder_rules("", (), enc_geo.depth)),
         ("trunk", trunk_geo, t3.t3_trunk_rules("", (), trunk_geo.depth)),
     ):
-        target = t3.flatten_pure(t3.abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
-        by_str = {t3.path_str(p): v for p, v in target.items()}
-        ours = {r.src: t3._source_shape(r.kind, tuple(by_str[t3.path_str(r.dst)].shape)) for r in rules}
+        target = flatten_dict(abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
+        by_str = {tree_map.path_str(p): v for p, v in target.items()}
+        ours = {
+            r.src: tree_map.source_shape(r.kind, tuple(by_str[tree_map.path_str(r.dst)].shape)) for r in rules
+        }
         theirs = {e["key"]: tuple(e["shape"]) for e in listing[part]["keys"]}
         assert ours == theirs, part
         assert len(rules) == len(target) == listing[part]["num_keys"]
@@ -195,8 +204,8 @@ def test_load_params_keyed_like_ftp1_model(fixture_dir, tmp_path):
     assert set(raw["tactile"]["shared_image_trunk"]) == {"blocks", "norm"}
     t3.main_convert(fixture_dir / "checkpoint", tmp_path / "conv")
     conv = t3.load_params(tmp_path / "conv")
-    fa = {tuple(map(str, p)): v for p, v in t3.flatten_pure(raw).items()}
-    fb = {tuple(map(str, p)): v for p, v in t3.flatten_pure(conv).items()}
+    fa = {tuple(map(str, p)): v for p, v in flatten_dict(raw).items()}
+    fb = {tuple(map(str, p)): v for p, v in flatten_dict(conv).items()}
     assert set(fa) == set(fb)
     for p in fa:
         np.testing.assert_array_equal(np.asarray(fb[p]), fa[p])

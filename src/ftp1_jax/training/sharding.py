@@ -18,6 +18,7 @@ from jax.sharding import Mesh
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ftp1_jax.shared import params_io
 from ftp1_jax.training import paths as _paths
 from ftp1_jax.training.config import ShardingConfig
 
@@ -118,7 +119,7 @@ def named(mesh: Mesh, specs: Any) -> Any:
 
 def unsharded_fraction(params: Mapping[str, Any], specs: Mapping[str, Any]) -> float:
     """Fraction of parameter bytes kept whole on every device (a MaxText-style guard rail)."""
-    flat_p, flat_s = _paths.flatten(params), _paths.flatten(specs)
+    flat_p, flat_s = params_io.flatten(params, sep="/"), params_io.flatten(specs, sep="/")
     total = sum(math.prod(v.shape) * np.dtype(v.dtype).itemsize for v in flat_p.values())
     whole = sum(
         math.prod(v.shape) * np.dtype(v.dtype).itemsize
@@ -126,11 +127,3 @@ def unsharded_fraction(params: Mapping[str, Any], specs: Mapping[str, Any]) -> f
         if all(a is None for a in flat_s[k])
     )
     return whole / max(total, 1)
-
-
-def constrain(x: jax.Array, spec: P, mesh: Mesh | None) -> jax.Array:
-    """Activation sharding constraint for GSPMD (jit) code; a no-op when `mesh` is None, which is how the
-    shard_map domain step calls the model (its axes are manual there and each device holds local data)."""
-    if mesh is None:
-        return x
-    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
