@@ -15,7 +15,7 @@ from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.t3 import ConversionError
 from ftp1_jax.conversion.t3 import flatten_pure
 from ftp1_jax.conversion.t3 import module_from_params
-from ftp1_jax.models.tactile import StateEncoder
+from ftp1_jax.models.tactile_encoders import StateEncoder
 
 HEADS = dict(encoder_heads=2, trunk_heads=2)  # tiny_overrides.json t3.encoder_heads / trunk_heads
 

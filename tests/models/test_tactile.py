@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from ftp1_jax.models import tactile as T
+from ftp1_jax.models import tactile_encoders as E
 from ftp1_jax.models.vit import T3SensorEncoder
 
 D_T = 8
@@ -79,15 +80,15 @@ def test_fourier_scaling_factors_bitwise_ftp1(shared_reference):
     ref = np.load(shared_reference / "ftp1_fixtures" / "tiny_a" / "outputs.npz")[
         "constants/fourier_scaling_factor_f32"
     ]
-    ours = T.fourier_scaling_factors(8, 1e-3, 1.0)
+    ours = E.fourier_scaling_factors(8, 1e-3, 1.0)
     assert ours.dtype == np.float32
     np.testing.assert_array_equal(ours, ref)
 
 
 def test_fourier_feature_channel_order():
     x = np.array([[0.1, -0.3], [0.7, 0.0]], np.float32)
-    s = T.fourier_scaling_factors(8)
-    got = np.asarray(T.fourier_embed(jnp.asarray(x)))
+    s = E.fourier_scaling_factors(8)
+    got = np.asarray(E.fourier_embed(jnp.asarray(x)))
     assert got.shape == (2, 2 + 16)
     np.testing.assert_array_equal(got[:, :2], x)
     for d in range(2):
@@ -105,7 +106,7 @@ def test_fourier_feature_channel_order():
     ],
 )
 def test_array_encoder_pooling_rule(shape, pools, out_hw):
-    enc = nnx.eval_shape(lambda: T.ArrayEncoder(shape, D_T, rngs=nnx.Rngs(0)))
+    enc = nnx.eval_shape(lambda: E.ArrayEncoder(shape, D_T, rngs=nnx.Rngs(0)))
     assert enc.pools == pools and enc.out_hw == out_hw
     c = 1 if len(shape) == 2 else shape[2]
     assert enc.convs[0].kernel.shape == (3, 3, 9 * c, 2 * D_T)

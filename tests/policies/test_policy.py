@@ -12,9 +12,9 @@ import pytest
 from ftp1_jax.conversion.ftp1 import convert_ftp1_checkpoint
 from ftp1_jax.policies import robots
 from ftp1_jax.policies.base import InputValidationError
-from ftp1_jax.policies.policy import CheckpointError
+from ftp1_jax.policies.checkpoint import CheckpointError
+from ftp1_jax.policies.checkpoint import load_checkpoint_config
 from ftp1_jax.policies.policy import create_trained_policy
-from ftp1_jax.policies.policy import load_checkpoint_config
 from ftp1_jax.serving.client import WebsocketClientPolicy
 from ftp1_jax.serving.protocol import ServerError
 from ftp1_jax.serving.server import ServerThread
@@ -264,7 +264,7 @@ def test_training_step_layout_reads_params_ema_and_assets(ckpt, tmp_path):
     import orbax.checkpoint as ocp
 
     from ftp1_jax.data import normalize as norm_lib
-    from ftp1_jax.policies.policy import resolve_checkpoint
+    from ftp1_jax.policies.checkpoint import resolve_checkpoint
     from ftp1_jax.shared import params_io
 
     cfg = load_checkpoint_config(ckpt)

@@ -151,7 +151,7 @@ def test_uncommitted_and_half_deleted_steps_are_never_picked_up(built, tmp_path)
     (root / "2").rename(root / f"2{_checkpoints.DELETING_MARKER}99-1")  # a retention killed mid-delete
     ck2 = _checkpoints.Checkpointer(root, CheckpointConfig(max_to_keep=5))
     assert ck2.all_steps() == [] and ck2.latest_step() is None
-    from ftp1_jax.policies.policy import _latest_step  # what serving a run directory picks
+    from ftp1_jax.policies.checkpoint import _latest_step  # what serving a run directory picks
 
     assert _latest_step(root) is None
     assert sorted(p.name for p in root.iterdir()) == ["4"]  # the half-deleted one is removed

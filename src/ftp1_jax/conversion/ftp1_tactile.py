@@ -39,13 +39,13 @@ from ftp1_jax.conversion.t3 import t3_encoder_rules
 from ftp1_jax.conversion.t3 import t3_trunk_rules
 from ftp1_jax.conversion.t3 import unflatten_pure
 from ftp1_jax.conversion.tree_map import ConversionError
-from ftp1_jax.models.tactile import StateEncoder
 from ftp1_jax.models.tactile import TactileBankConfig
 from ftp1_jax.models.tactile import TactileEncoderBank
 from ftp1_jax.models.tactile import TactileSpec
 from ftp1_jax.models.tactile import ViTGeometry
 from ftp1_jax.models.tactile import bank_config_from_tactile_input_config
 from ftp1_jax.models.tactile import groups_from_batch
+from ftp1_jax.models.tactile_encoders import StateEncoder
 
 PREFIX = "hpt_tactile_encoder."
 SHARED_PREFIX = PREFIX + "shared_image_chunk_encoder."

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ftp1_jax.models import tactile as tactile_lib
+from ftp1_jax.models.tactile_encoders import StateEncoder
 
 PROPRIO_LN_EPS = 1e-5
 
@@ -43,7 +44,7 @@ def init_tactile_parts(model: nnx.Module, rngs: nnx.Rngs) -> None:
     cfg = model.cfg
     # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
     model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
-    model.state_encoder = tactile_lib.StateEncoder(
+    model.state_encoder = StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
     if cfg.variant == "tactile_vla":

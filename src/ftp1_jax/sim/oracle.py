@@ -82,4 +82,4 @@ class OraclePolicy:
                 f"that differs from the training pipeline's by {err:.2e} (> {self.atol})"
             )
         self.cursor[env] = (e, t + self.replan_every)
-        return {"actions": self.policy._robot_actions(ep["actions"][t], unified_state)}
+        return {"actions": self.policy.robot_actions(ep["actions"][t], unified_state)}

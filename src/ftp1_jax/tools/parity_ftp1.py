@@ -30,7 +30,7 @@ from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
-from ftp1_jax.models.tactile import fourier_scaling_factors
+from ftp1_jax.models.tactile_encoders import fourier_scaling_factors
 from ftp1_jax.models.vla import masked_mse
 
 
