@@ -33,11 +33,11 @@ def main() -> None:
 
     import jax
     import numpy as np
-    from ftp1_train_toy import DOMAINS
-    from ftp1_train_toy import ToyDataConfig
-    from ftp1_train_toy import ToyModelConfig
-    from ftp1_train_toy import make_device_batch
-    from ftp1_train_toy import stack
+    from toy_model import DOMAINS
+    from toy_model import ToyDataConfig
+    from toy_model import ToyModelConfig
+    from toy_model import make_device_batch
+    from toy_model import stack
 
     from ftp1_jax.training import config as _config
     from ftp1_jax.training import domain_step as _domain_step

@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     from ftp1_jax.models import batch as model_batch
-    from ftp1_jax.models.stacked import REMAT_POLICIES
+    from ftp1_jax.models.layer_stack import REMAT_POLICIES
     from ftp1_jax.tools.bench import latency_stats
     from ftp1_jax.training import train as train_lib
 

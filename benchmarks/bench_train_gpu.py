@@ -11,7 +11,7 @@ areas 0 and 1 and a 6-axis F/T in area 15, horizon 32. Prints compile time, medi
 device memory, MFU (model FLOPs = 3 x the forward FLOPs of ``tools/flops.py`` per sample, as a fraction of the
 989 TFLOP/s dense bf16 peak) and the hardware fraction (``analytic_fraction_of_bf16_peak``: 4 x forward with the
 full recompute of ``nothing_saveable``, 3 x otherwise); XLA's ``xla_flops_per_step`` counts scanned layers once
-and undercounts. ``--remat-policy`` is ``ModelConfig.remat_policy`` (the names of ``models/stacked.py``
+and undercounts. ``--remat-policy`` is ``ModelConfig.remat_policy`` (the names of ``models/layer_stack.py``
 ``REMAT_POLICIES``, each a ``jax.checkpoint_policies`` policy); ``--attention`` is ``ModelConfig.attention_impl``.
 ``--tiny`` uses the toy geometry so the script runs on a CPU (``cudnn`` becomes ``xla`` there).
 """
@@ -29,7 +29,7 @@ from jax.sharding import NamedSharding
 
 from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
-from ftp1_jax.models.stacked import REMAT_POLICIES
+from ftp1_jax.models.layer_stack import REMAT_POLICIES
 from ftp1_jax.tools.bench import BF16_DENSE_PEAK_TFLOPS
 from ftp1_jax.tools.bench import latency_stats
 from ftp1_jax.tools.bench import mfu

@@ -1,4 +1,4 @@
-"""Make the toy model/data helper (ftp1_train_toy.py) importable from the tests in this folder."""
+"""Make the toy model/data helper (toy_model.py) importable from the tests in this folder."""
 
 import pathlib
 import sys

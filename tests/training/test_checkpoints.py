@@ -7,8 +7,8 @@ import json
 import jax
 import numpy as np
 import pytest
-from ftp1_train_toy import ToyDataConfig
-from ftp1_train_toy import ToyModelConfig
+from toy_model import ToyDataConfig
+from toy_model import ToyModelConfig
 
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from ftp1_train_toy import ToyDataConfig
-from ftp1_train_toy import ToyModelConfig
+from toy_model import ToyDataConfig
+from toy_model import ToyModelConfig
 
 from ftp1_jax.training import config as _config
 

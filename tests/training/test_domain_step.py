@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from ftp1_train_toy import ToyDataConfig
-from ftp1_train_toy import ToyIterator
-from ftp1_train_toy import ToyModelConfig
+from toy_model import ToyDataConfig
+from toy_model import ToyIterator
+from toy_model import ToyModelConfig
 
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step as _domain_step

@@ -42,11 +42,11 @@ def _script():
 
 @pytest.fixture
 def toy_sections(monkeypatch):
-    """The script's default sections become the toy model and data of ftp1_train_toy.py."""
+    """The script's default sections become the toy model and data of toy_model.py."""
     monkeypatch.setattr(
         _config,
         "SECTION_TYPES",
-        {"model": "ftp1_train_toy:ToyModelConfig", "data": "ftp1_train_toy:ToyDataConfig"},
+        {"model": "toy_model:ToyModelConfig", "data": "toy_model:ToyDataConfig"},
     )
 
 

@@ -11,9 +11,9 @@ import sys
 import jax
 import numpy as np
 import pytest
-from ftp1_train_toy import ToyDataConfig
-from ftp1_train_toy import ToyIterator
-from ftp1_train_toy import ToyModelConfig
+from toy_model import ToyDataConfig
+from toy_model import ToyIterator
+from toy_model import ToyModelConfig
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.training import checkpoints as _checkpoints

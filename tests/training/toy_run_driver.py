@@ -22,9 +22,9 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
-from ftp1_train_toy import ToyDataConfig
-from ftp1_train_toy import ToyIterator
-from ftp1_train_toy import ToyModelConfig
+from toy_model import ToyDataConfig
+from toy_model import ToyIterator
+from toy_model import ToyModelConfig
 
 TOTAL_STEPS = 6
 MODEL = ToyModelConfig(action_dim=7, action_horizon=3, width=16)

@@ -147,7 +147,7 @@ class DataConfig:
         ``next`` is this process's share of one global step (``layout.num_local_devices`` one-domain blocks of
         ``layout.local_batch_size`` rows), with ``get_state``/``set_state``, ``domain_names``, ``norm_stats()``."""
         from ftp1_jax.data.pipeline import make_domain_batch_iterator
-        from ftp1_jax.data.stacked import StackedBatchIterator
+        from ftp1_jax.data.trainer_batch import StackedBatchIterator
 
         inner = make_domain_batch_iterator(
             self,

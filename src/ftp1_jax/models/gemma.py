@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ftp1_jax.models import lora as lora_lib
-from ftp1_jax.models.stacked import make_stacked
-from ftp1_jax.models.stacked import scan_stacked
+from ftp1_jax.models.layer_stack import make_stacked
+from ftp1_jax.models.layer_stack import scan_stacked
 
 PALIGEMMA_VOCAB_SIZE = 257_152
 BIG_NEG = -2.3819763e38  # masked logit value used by openpi / gemma

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ftp1_jax.models.stacked import make_stacked
-from ftp1_jax.models.stacked import scan_stacked
+from ftp1_jax.models.layer_stack import make_stacked
+from ftp1_jax.models.layer_stack import scan_stacked
 
 # Widths/depths/mlp/heads of the big_vision ViT family (Table 2 of arXiv 2106.04560, plus "mu" for tests).
 _VIT_SIZES = {
