@@ -22,7 +22,7 @@ import numpy as np
 def synthetic_stats(cfg, seed: int = 0):
     """[domain, shared] z-score NormStats for ``cfg``'s state, actions and every tactile encoder."""
     from ftp1_jax.data import normalize as norm_lib
-    from ftp1_jax.models.tactile import image_hwc
+    from ftp1_jax.embodiment.schema import image_hwc
 
     rng = np.random.default_rng(seed)
     d = cfg.action_dim
@@ -65,7 +65,7 @@ def synthetic_stats(cfg, seed: int = 0):
 
 def bench_observation(cfg, camera_size: int = 224, seed: int = 0) -> dict:
     """One raw observation: 224 px uint8 cameras, a group per tactile encoder, pre-tokenised prompt."""
-    from ftp1_jax.models.tactile import image_hwc
+    from ftp1_jax.embodiment.schema import image_hwc
 
     rng = np.random.default_rng(seed)
     obs = {

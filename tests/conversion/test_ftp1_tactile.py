@@ -214,15 +214,15 @@ def _assert_same_tree(a, b):
 def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
     """Rules + the abstract full-size bank reproduce every tactile key/shape FTP-1's release writes."""
     from ftp1_jax.conversion import t3
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.tactile import TactileBankConfig
     from ftp1_jax.models.tactile import TactileEncoderBank
-    from ftp1_jax.models.tactile import TactileSpec
 
     listing = json.loads((shared_reference / "FTP1_FULL_SIZE_KEYS_bf16.json").read_text())
     specs = []
     for key in listing["hpt_tokenizer"]:
         sensor, typ, *shape = key.split("_")
-        specs.append(TactileSpec(sensor, typ, tuple(int(s) for s in shape)))
+        specs.append(TactileSensor(sensor, typ, tuple(int(s) for s in shape)))
     config = TactileBankConfig(token_dim=512, specs=tuple(specs))
     target = t3.flatten_pure(t3.abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
     by_str = {t3.path_str(p): v for p, v in target.items()}

@@ -34,12 +34,12 @@ PAPER_SENSORS = {
 def test_registry_holds_the_21_sensors_with_ftp1_keys():
     assert len(PAPER_SENSORS) == 21 and set(sensors.list_sensors()) >= PAPER_SENSORS
     names = sorted(PAPER_SENSORS)
-    assert sensors.tokenizer_key(sensors.get_sensor("GelSightMini")) == "GelSightMini_image_224_224_3"
-    assert sensors.tokenizer_key(sensors.get_sensor("XelaUSkin")) == "XelaUSkin_matrix_4_4_3"
-    assert sensors.tokenizer_key(sensors.get_sensor("ATI-Mini45")) == "ATI-Mini45_state_6"
-    assert sensors.tokenizer_key(sensors.get_sensor("3DViTac")) == "3DViTac_matrix_12_32"
-    assert sensors.tokenizer_key(sensors.get_sensor("InspireTorque")) == "InspireTorque_state_1"
-    assert sensors.tokenizer_key(sensors.get_sensor("BinaryContact")) == "BinaryContact_binary_1"
+    assert sensors.get_sensor("GelSightMini").key == "GelSightMini_image_224_224_3"
+    assert sensors.get_sensor("XelaUSkin").key == "XelaUSkin_matrix_4_4_3"
+    assert sensors.get_sensor("ATI-Mini45").key == "ATI-Mini45_state_6"
+    assert sensors.get_sensor("3DViTac").key == "3DViTac_matrix_12_32"
+    assert sensors.get_sensor("InspireTorque").key == "InspireTorque_state_1"
+    assert sensors.get_sensor("BinaryContact").key == "BinaryContact_binary_1"
     assert {sensors.get_sensor(n).type for n in names} == {"image", "matrix", "state", "binary"}
 
 
@@ -58,10 +58,10 @@ def test_register_and_extend_by_folder(tmp_path, monkeypatch):
     sensors.reload_registry()
     try:
         spec = sensors.get_sensor("TestOnlyTaxel")
-        assert spec.per_area_shape == (4, 4, 3) and spec.areas == (0, 1)
+        assert spec.shape == (4, 4, 3) and spec.areas == (0, 1)
         assert sensors.has_sensor("GelSightMini")  # the repository folder is still loaded
         sensors.register_sensor("RunTime", "state", (3,), (15,))
-        assert sensors.tokenizer_key(sensors.get_sensor("RunTime")) == "RunTime_state_3"
+        assert sensors.get_sensor("RunTime").key == "RunTime_state_3"
         with pytest.raises(ValueError, match="already registered"):
             sensors.register_sensor("RunTime", "state", (4,))
     finally:
@@ -72,10 +72,10 @@ def test_register_and_extend_by_folder(tmp_path, monkeypatch):
 
 def test_bad_specs_are_rejected():
     with pytest.raises(ValueError, match="type must be one of"):
-        sensors.SensorSpec("X", "video", (3,))
+        sensors.RegisteredSensor("X", "video", (3,))
     with pytest.raises(ValueError, match=r"\(224, 224, 3\)"):
-        sensors.SensorSpec("X", "image", (48, 48, 3))
+        sensors.RegisteredSensor("X", "image", (48, 48, 3))
     with pytest.raises(ValueError, match=r"areas must be in 0\.\.23"):
-        sensors.SensorSpec("X", "state", (6,), (30,))
+        sensors.RegisteredSensor("X", "state", (6,), (30,))
     with pytest.raises(ValueError, match="unknown fields"):
-        sensors.SensorSpec.from_dict({"name": "X", "type": "state", "per_area_shape": [1], "shape": 2})
+        sensors.RegisteredSensor.from_dict({"name": "X", "type": "state", "per_area_shape": [1], "shape": 2})

@@ -18,6 +18,7 @@ from ftp1_jax.data.generate import synthetic_episode
 from ftp1_jax.data.norm_stats import compute_norm_stats
 from ftp1_jax.data.sample import reset_sensor_warnings
 from ftp1_jax.data.zarr_io import ZarrEpisodeWriter
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.tools import parity
 
 DOMAIN, REPO, HORIZON = "OXTLike", "unregistered_sensors", 4
@@ -60,7 +61,7 @@ def dataset(tmp_path_factory):
     """A parity-data fixture folder (data/, dataset_config.json, fixture_config.json, assets/ norm stats)."""
     assert not sensor_registry.has_sensor("ATI-Nano17") and not sensor_registry.has_sensor("PaXiniGen3")
     assert not sensor_registry.has_sensor("FSRSwitch")
-    assert sensor_registry.get_sensor("PaxiniGen3").per_area_shape == (10, 10, 3)
+    assert sensor_registry.get_sensor("PaxiniGen3").shape == (10, 10, 3)
     root = tmp_path_factory.mktemp("unregistered")
     rng = np.random.default_rng(7)
     episodes = [_episode(rng, 12), _episode(rng, 14)]
@@ -120,7 +121,7 @@ def test_parity_data_reproduces_the_stored_values_with_one_warning_per_sensor(da
             assert str(pred[f"{sid}/tactile_type/{name}"]) == ttype
             offset = 24 if side == "left" else 0
             np.testing.assert_array_equal(pred[f"{sid}/tactile_function_area/{name}"], np.add(areas, offset))
-            key = sensor_registry.make_tokenizer_key(sensor, ttype, shape)
+            key = TactileSensor(sensor, ttype, shape).key
             if ttype == "binary":
                 expected = raw  # "ignore": passed through
             else:

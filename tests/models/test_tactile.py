@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.models import tactile as T
 from ftp1_jax.models import tactile_encoders as E
 from ftp1_jax.models.vit import T3SensorEncoder
@@ -23,7 +24,7 @@ IMG, TAX, FT, BIN = "Gel_image_32_32_3", "Tax_matrix_4_4_3", "FT_state_6", "Bin_
 def bank() -> T.TactileEncoderBank:
     config = T.TactileBankConfig(
         token_dim=D_T,
-        specs=T.specs_from_list(
+        specs=unique_sensors(
             [
                 ("Gel", "image", (32, 32, 3)),
                 ("Tax", "matrix", (4, 4, 3)),
@@ -246,7 +247,7 @@ def test_config_from_tactile_input_config_and_groups(shared_reference):
         "WristFT6_state_6",
     ]
     entry = config.resolve("TinyGripper_Train", "right_tactile_taxel")
-    assert entry.function_areas == (2, 3) and entry.history == 1
+    assert entry.areas == (2, 3) and entry.frames == 1
     with pytest.raises(KeyError, match="has no tactile key 'left_tactile_palm'"):
         config.resolve("TinyGripper_Train", "left_tactile_palm")
     groups = T.groups_from_batch(

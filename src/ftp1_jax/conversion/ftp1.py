@@ -25,9 +25,10 @@ from ftp1_jax.conversion.tree_map import Skip
 from ftp1_jax.conversion.tree_map import Target
 from ftp1_jax.conversion.tree_map import convert_tree
 from ftp1_jax.conversion.tree_map import regex_rule
+from ftp1_jax.embodiment.schema import parse_tactile_input_config
+from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.models import gemma
 from ftp1_jax.models.config import ModelConfig
-from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.shared import params_io
 
 PWE = "paligemma_with_expert."
@@ -345,12 +346,9 @@ def model_config_from_ftp1(
             f"{ckpt_dir / 'model_config.json'}: state_input_mode {mc.get('state_input_mode')!r} is not supported; "
             "every released FTP-1 checkpoint uses 'adarms'"
         )
-    tic = json.loads((ckpt_dir / "tactile_input_config_file.json").read_text())
-    specs = {}
-    for domain in tic.values():
-        for entry in domain.values():
-            s = TactileSensorConfig(entry["sensor"], entry["type"], tuple(entry["shape"][2:]))
-            specs.setdefault(s.key, s)
+    tic_path = ckpt_dir / "tactile_input_config_file.json"
+    groups = parse_tactile_input_config(json.loads(tic_path.read_text()), str(tic_path))
+    sensors = unique_sensors(g.sensor for domain in groups.values() for g in domain.values())
     hf = sizes.get("paligemma_hf")
     fields = {}
     if hf:
@@ -375,9 +373,9 @@ def model_config_from_ftp1(
         max_token_len=int(mc["max_token_len"]),
         vocab_size=int(hf["vocab_size"]) if hf else gemma.PALIGEMMA_VOCAB_SIZE,
         dtype=dtype or mc.get("dtype", "bfloat16"),
-        tactile_sensors=tuple(specs.values()),
+        tactile_sensors=sensors,
         fourier_dim=int(mc.get("tactile_tokenizer_config", {}).get("fourier_dim", 8)),
-        tactile_shared_trunk=any(s.type == "image" for s in specs.values()),
+        tactile_shared_trunk=any(s.type == "image" for s in sensors),
     )
     if "siglip_variant_dict" in fields:
         cfg = cfg.replace(siglip_variant=fields["siglip_variant_dict"])

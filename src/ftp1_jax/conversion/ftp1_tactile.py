@@ -39,9 +39,9 @@ from ftp1_jax.conversion.t3 import t3_encoder_rules
 from ftp1_jax.conversion.t3 import t3_trunk_rules
 from ftp1_jax.conversion.t3 import unflatten_pure
 from ftp1_jax.conversion.tree_map import ConversionError
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.tactile import TactileBankConfig
 from ftp1_jax.models.tactile import TactileEncoderBank
-from ftp1_jax.models.tactile import TactileSpec
 from ftp1_jax.models.tactile import ViTGeometry
 from ftp1_jax.models.tactile import bank_config_from_tactile_input_config
 from ftp1_jax.models.tactile import groups_from_batch
@@ -52,7 +52,7 @@ SHARED_PREFIX = PREFIX + "shared_image_chunk_encoder."
 SHARED_FILE = "shared_image_chunk_encoder.safetensors"
 
 
-def tokenizer_rules(bank_config: TactileBankConfig, spec: TactileSpec, src_prefix: str) -> list[Rule]:
+def tokenizer_rules(bank_config: TactileBankConfig, spec: TactileSensor, src_prefix: str) -> list[Rule]:
     """Rules for one FTP-1 tokenizer (keys relative to the tokenizer module, under ``src_prefix``)."""
     dst = ("encoders", spec.key)
     if spec.type == "image":
@@ -434,7 +434,7 @@ def fixture_batch_groups(
             d
             for d, entries in bank.config.domains.items()
             if all(
-                key in entries and tuple(tactiles[key].shape[3:]) == entries[key].spec.shape for key in keys
+                key in entries and tuple(tactiles[key].shape[3:]) == entries[key].sensor.shape for key in keys
             )
         ]
         if len(cands) != 1:

@@ -93,7 +93,7 @@ def synthetic_episode(
     for item in sensors:
         spec = dict(item) if isinstance(item, Mapping) else {"sensor": item}
         sensor = get_sensor(spec["sensor"])
-        group = spec.get("group", sensor.name.lower().replace("-", ""))
+        group = spec.get("group", sensor.sensor.lower().replace("-", ""))
         areas = list(spec.get("areas", sensor.areas or (0,)))
         n = len(areas)
         for side in [spec["side"]] if "side" in spec else arms:
@@ -105,11 +105,11 @@ def synthetic_episode(
             elif sensor.type == "binary":
                 data = (_smooth(rng, t, n) > 0).astype(np.float32).reshape(t, n, 1)
             else:
-                d = int(np.prod(sensor.per_area_shape))
-                data = _smooth(rng, t, n * d, 1.0).reshape(t, n, *sensor.per_area_shape).astype(np.float32)
+                d = int(np.prod(sensor.shape))
+                data = _smooth(rng, t, n * d, 1.0).reshape(t, n, *sensor.shape).astype(np.float32)
             ep[f"{side}_tactile_data_{group}"] = data
             ep[f"{side}_tactile_area_{group}"] = np.tile(np.array(areas, dtype=np.int64), (t, 1))
-            ep[f"{side}_tactile_sensor_{group}"] = np.array([sensor.name] * t)
+            ep[f"{side}_tactile_sensor_{group}"] = np.array([sensor.sensor] * t)
             ep[f"{side}_tactile_type_{group}"] = np.array([sensor.type] * t)
     if supplementary:
         ep["supplementary_joints"] = _smooth(rng, t, supplementary, 0.3).astype(np.float32)

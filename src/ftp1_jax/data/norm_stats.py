@@ -33,8 +33,8 @@ from ftp1_jax.data.normalize import IMAGE_PREPROCESS
 from ftp1_jax.data.normalize import NormStats
 from ftp1_jax.data.normalize import stats_file_names
 from ftp1_jax.data.sample import RawSample
-from ftp1_jax.data.sensors import make_tokenizer_key
 from ftp1_jax.data.source import DomainSource
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.shared.files import atomic_write_text
 
 STD_FLOOR = 1e-8
@@ -156,7 +156,7 @@ class StatsAccumulator:
         for name, arr in raw.tactile.items():
             ttype = raw.tactile_type[name]
             shape = tuple(arr.shape[2:])
-            key = make_tokenizer_key(raw.tactile_sensor[name], ttype, shape)
+            key = TactileSensor(raw.tactile_sensor[name], ttype, shape).key
             self.kinds[key] = ttype
             if ttype == "binary":
                 continue

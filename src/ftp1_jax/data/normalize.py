@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ftp1_jax.data.errors import DataError
-from ftp1_jax.data.sensors import make_tokenizer_key
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.shared.files import atomic_write_text
 
 EPS = 1e-8
@@ -304,7 +304,7 @@ def tactile_stats_key(name: str, sample: dict, stats: NormStats) -> str | None:
         return None
     arr = np.asarray(sample["tactile"][name])
     lead = 1 + (np.asarray(areas).ndim if areas is not None else 1)
-    key = make_tokenizer_key(str(sensor), str(ttype), arr.shape[lead:])
+    key = TactileSensor(str(sensor), str(ttype), arr.shape[lead:]).key
     return key if key in tac else None
 
 

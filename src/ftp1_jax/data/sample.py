@@ -33,19 +33,21 @@ from ftp1_jax.data.zarr_io import CAMERA_KEYS
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 from ftp1_jax.embodiment.rotation import matrix_to_pose9
 from ftp1_jax.embodiment.rotation import pose6_to_matrix
+from ftp1_jax.embodiment.schema import TACTILE_IMAGE_SIZE
+from ftp1_jax.embodiment.schema import TACTILE_TYPES
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.embodiment.unified import ACTION_DIM
 from ftp1_jax.embodiment.unified import AREAS_PER_HAND
 from ftp1_jax.embodiment.unified import ARM_BLOCK_DIM
 from ftp1_jax.embodiment.unified import ARM_JOINT_DIM
 from ftp1_jax.embodiment.unified import GRIPPER_HAND_SLOT
 from ftp1_jax.embodiment.unified import HAND_SLOTS
-from ftp1_jax.embodiment.unified import LEFT_OFFSET
 from ftp1_jax.embodiment.unified import SUPPLEMENTARY_DIM
+from ftp1_jax.embodiment.unified import tactile_slots
 
 POSE_REPS = ("relative", "abs", "rel", "delta")
 JOINT_REPS = ("abs", "absolute", "relative", "mix")
 GLITCH_THRESHOLD = 100.0
-TACTILE_IMAGE_SIZE = 224
 DEFAULT_PROMPT = "finish tasks."
 log = logging.getLogger("ftp1_jax.data")
 
@@ -341,13 +343,17 @@ def _side_block(
             )
         if ttype == "image":
             values = _resize_tactile_images(values, view, key, tt, spec.tactile_image_size)
-        elif ttype not in sensor_registry.TACTILE_TYPES:
+        elif ttype not in TACTILE_TYPES:
             raise DataError(
-                f"tactile type must be one of {sensor_registry.TACTILE_TYPES}, found {ttype!r}: {view.loc(companions['type'], tt)}"
+                f"tactile type must be one of {TACTILE_TYPES}, found {ttype!r}: {view.loc(companions['type'], tt)}"
             )
-        _check_sensor(view, sensor, ttype, values.shape[2:], spec, key, tt)
+        try:
+            found = TactileSensor(sensor, ttype, values.shape[2:])
+        except ValueError as err:
+            raise DataError(f"{err}: {view.loc(companions['sensor'], tt)}") from err
+        _check_sensor(view, found, spec, key, tt)
         tactile["data"][name] = values
-        tactile["area"][name] = areas + (LEFT_OFFSET if side == "left" else 0)
+        tactile["area"][name] = tactile_slots(side, areas)
         tactile["sensor"][name] = sensor
         tactile["type"][name] = ttype
 
@@ -387,15 +393,13 @@ _SENSOR_WARNINGS: set[tuple[str, str]] = set()
 _SENSOR_WARNINGS_LOCK = threading.Lock()
 
 
-def _check_sensor(
-    view: _EpisodeView, sensor: str, ttype: str, shape: tuple[int, ...], spec: SampleSpec, key: str, t: int
-) -> None:
+def _check_sensor(view: _EpisodeView, found: TactileSensor, spec: SampleSpec, key: str, t: int) -> None:
     """The data defines a tactile group's sensor, type and per-area shape (as in FTP-1); the registry documents
     them. A sensor the registry lacks, or has with another type or per-area shape, loads as the data says, with
     one warning per (dataset, sensor); ``spec.strict_sensors`` makes both cases a ``DataError``."""
+    sensor, ttype, shape = found.sensor, found.type, found.shape
     reg = sensor_registry.get_sensor(sensor) if sensor_registry.has_sensor(sensor) else None
-    shape = tuple(int(s) for s in shape)
-    if reg is not None and reg.type == ttype and reg.per_area_shape == shape:
+    if reg is not None and reg.type == ttype and reg.shape == shape:
         return
     if reg is None:
         problem = f"unknown tactile sensor {sensor!r}"
@@ -405,7 +409,7 @@ def _check_sensor(
         )
     else:
         problem = (
-            f"sensor {sensor!r} is registered as type {reg.type!r} with per-area shape {reg.per_area_shape}, "
+            f"sensor {sensor!r} is registered as type {reg.type!r} with per-area shape {reg.shape}, "
             f"found type {ttype!r} with per-area shape {shape}"
         )
         error = f"{problem}; fix configs/sensors/{sensor}.json or the dataset"
@@ -422,7 +426,7 @@ def _check_sensor(
         problem,
         ttype,
         shape,
-        sensor_registry.make_tokenizer_key(sensor, ttype, shape),
+        found.key,
         view.loc(key, t),
     )
 

@@ -17,73 +17,74 @@ import json
 import os
 import pathlib
 from collections.abc import Iterable
+from collections.abc import Mapping
 from collections.abc import Sequence
+from typing import Any
 
+from ftp1_jax.embodiment.schema import TACTILE_IMAGE_SIZE
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.embodiment.unified import AREAS_PER_HAND
 
-TACTILE_TYPES = ("image", "matrix", "state", "binary")
-IMAGE_SIZE = 224
+JSON_FIELDS = ("name", "type", "per_area_shape", "areas", "description", "evidence", "used_by")
 
 
 @dataclasses.dataclass(frozen=True)
-class SensorSpec:
-    """One tactile sensor kind. ``per_area_shape`` is what one area looks like after the loader."""
+class RegisteredSensor(TactileSensor):
+    """A registry entry: the sensor itself (name, type, per-area shape: a ``TactileSensor``) and what the
+    registry adds about it, which the model and the data never read: default function areas per hand (0..23),
+    a description, the evidence for it and the data sets that use it. ``shape`` is what one area looks like
+    after the loader (image sensors: (224, 224, 3))."""
 
-    name: str
-    type: str
-    per_area_shape: tuple[int, ...]
     areas: tuple[int, ...] = ()
     description: str = ""
     evidence: str = ""
     used_by: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        if not self.name or "/" in self.name:
-            raise ValueError(f"SensorSpec: bad sensor name {self.name!r}")
-        if self.type not in TACTILE_TYPES:
+        super().__post_init__()
+        if self.type == "image" and self.shape != (TACTILE_IMAGE_SIZE, TACTILE_IMAGE_SIZE, 3):
             raise ValueError(
-                f"SensorSpec {self.name}: type must be one of {TACTILE_TYPES}, found {self.type!r}"
-            )
-        shape = tuple(int(s) for s in self.per_area_shape)
-        if not shape or any(s <= 0 for s in shape):
-            raise ValueError(
-                f"SensorSpec {self.name}: per_area_shape must be non-empty positive, found {shape}"
-            )
-        if self.type == "image" and shape != (IMAGE_SIZE, IMAGE_SIZE, 3):
-            raise ValueError(
-                f"SensorSpec {self.name}: image sensors are delivered as (224, 224, 3) by the loader, found {shape}"
+                f"sensor {self.sensor}: image sensors are delivered as (224, 224, 3) by the loader, found "
+                f"{self.shape}"
             )
         areas = tuple(int(a) for a in self.areas)
         if any(not 0 <= a < AREAS_PER_HAND for a in areas):
-            raise ValueError(f"SensorSpec {self.name}: areas must be in 0..23, found {areas}")
-        object.__setattr__(self, "per_area_shape", shape)
+            raise ValueError(f"sensor {self.sensor}: areas must be in 0..23, found {areas}")
         object.__setattr__(self, "areas", areas)
         object.__setattr__(self, "used_by", tuple(self.used_by))
 
     @classmethod
-    def from_dict(cls, d: dict, *, source: str = "") -> SensorSpec:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
+    def from_dict(cls, d: Mapping[str, Any], *, where: str = "") -> RegisteredSensor:
+        """From a ``configs/sensors/*.json`` object: ``name``, ``type``, ``per_area_shape`` and optional
+        ``areas``, ``description``, ``evidence``, ``used_by``."""
+        where = where or str(d.get("name"))
+        unknown = set(d) - set(JSON_FIELDS)
         if unknown:
-            raise ValueError(f"sensor config {source or d.get('name')}: unknown fields {sorted(unknown)}")
+            raise ValueError(f"sensor config {where}: unknown fields {sorted(unknown)}")
         missing = {"name", "type", "per_area_shape"} - set(d)
         if missing:
-            raise ValueError(f"sensor config {source or d.get('name')}: missing fields {sorted(missing)}")
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+            raise ValueError(f"sensor config {where}: missing fields {sorted(missing)}")
+        return cls(
+            d["name"],
+            d["type"],
+            tuple(d["per_area_shape"]),
+            tuple(d.get("areas", ())),
+            d.get("description", ""),
+            d.get("evidence", ""),
+            tuple(d.get("used_by", ())),
+        )
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
-
-
-def tokenizer_key(spec: SensorSpec) -> str:
-    """FTP-1's tokenizer / norm-stat key ``f"{sensor}_{type}_{'_'.join(per_area_shape)}"``."""
-    return make_tokenizer_key(spec.name, spec.type, spec.per_area_shape)
-
-
-def make_tokenizer_key(sensor: str, tactile_type: str, per_area_shape: Sequence[int]) -> str:
-    """``<sensor>_<type>_<d1>_<d2>...`` from its parts, e.g. ``XelaUSkin_matrix_4_4_3``."""
-    return f"{sensor}_{tactile_type}_{'_'.join(str(int(s)) for s in per_area_shape)}"
+    def to_dict(self) -> dict[str, Any]:
+        """The ``configs/sensors/*.json`` object (the inverse of ``from_dict``)."""
+        return {
+            "name": self.sensor,
+            "type": self.type,
+            "per_area_shape": list(self.shape),
+            "areas": list(self.areas),
+            "description": self.description,
+            "evidence": self.evidence,
+            "used_by": list(self.used_by),
+        }
 
 
 def default_config_dirs() -> list[pathlib.Path]:
@@ -97,9 +98,9 @@ def default_config_dirs() -> list[pathlib.Path]:
     return dirs
 
 
-def load_sensor_files(dirs: Iterable[pathlib.Path]) -> dict[str, SensorSpec]:
+def load_sensor_files(dirs: Iterable[pathlib.Path]) -> dict[str, RegisteredSensor]:
     """Parse every ``*.json`` in ``dirs`` (sorted by file name); duplicate names are an error."""
-    out: dict[str, SensorSpec] = {}
+    out: dict[str, RegisteredSensor] = {}
     origin: dict[str, pathlib.Path] = {}
     for d in dirs:
         for file in sorted(pathlib.Path(d).glob("*.json")):
@@ -108,18 +109,20 @@ def load_sensor_files(dirs: Iterable[pathlib.Path]) -> dict[str, SensorSpec]:
             except json.JSONDecodeError as err:
                 raise ValueError(f"sensor config {file}: invalid JSON: {err}") from err
             for obj in payload if isinstance(payload, list) else [payload]:
-                spec = SensorSpec.from_dict(obj, source=str(file))
-                if spec.name in out:
-                    raise ValueError(f"sensor {spec.name!r} defined twice: {origin[spec.name]} and {file}")
-                out[spec.name] = spec
-                origin[spec.name] = file
+                spec = RegisteredSensor.from_dict(obj, where=str(file))
+                if spec.sensor in out:
+                    raise ValueError(
+                        f"sensor {spec.sensor!r} defined twice: {origin[spec.sensor]} and {file}"
+                    )
+                out[spec.sensor] = spec
+                origin[spec.sensor] = file
     return out
 
 
-_REGISTRY: dict[str, SensorSpec] | None = None
+_REGISTRY: dict[str, RegisteredSensor] | None = None
 
 
-def _registry() -> dict[str, SensorSpec]:
+def _registry() -> dict[str, RegisteredSensor]:
     global _REGISTRY
     if _REGISTRY is None:
         _REGISTRY = load_sensor_files(default_config_dirs())
@@ -141,7 +144,7 @@ def has_sensor(name: str) -> bool:
     return name in _registry()
 
 
-def get_sensor(name: str) -> SensorSpec:
+def get_sensor(name: str) -> RegisteredSensor:
     """The registered spec of ``name``; an unknown name raises ``KeyError`` saying how to add it."""
     try:
         return _registry()[name]
@@ -154,25 +157,25 @@ def get_sensor(name: str) -> SensorSpec:
 
 
 def register_sensor(
-    name: str | SensorSpec,
+    name: str | RegisteredSensor,
     type: str | None = None,
     per_area_shape: Sequence[int] | None = None,
     areas: Sequence[int] = (),
     *,
     description: str = "",
     overwrite: bool = False,
-) -> SensorSpec:
+) -> RegisteredSensor:
     """Add a sensor at run time (the config folder is the persistent way). Returns the spec."""
-    if isinstance(name, SensorSpec):
+    if isinstance(name, RegisteredSensor):
         spec = name
     else:
         if type is None or per_area_shape is None:
             raise ValueError("register_sensor: type and per_area_shape are required")
-        spec = SensorSpec(name, type, tuple(per_area_shape), tuple(areas), description=description)
+        spec = RegisteredSensor(name, type, tuple(per_area_shape), tuple(areas), description=description)
     reg = _registry()
-    if spec.name in reg and reg[spec.name] != spec and not overwrite:
+    if spec.sensor in reg and reg[spec.sensor] != spec and not overwrite:
         raise ValueError(
-            f"sensor {spec.name!r} is already registered as {reg[spec.name]}; pass overwrite=True"
+            f"sensor {spec.sensor!r} is already registered as {reg[spec.sensor]}; pass overwrite=True"
         )
-    reg[spec.name] = spec
+    reg[spec.sensor] = spec
     return spec

@@ -26,7 +26,7 @@ import numpy as np
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.pipeline import DomainBatchIterator
-from ftp1_jax.data.sensors import make_tokenizer_key
+from ftp1_jax.embodiment.schema import TactileSensor
 
 _PASS = (
     "state",
@@ -43,13 +43,20 @@ _PASS = (
 
 @dataclasses.dataclass(frozen=True)
 class TactileSlot:
-    """Schema of one tokenizer key: frames, max areas, per-area shape, dtype."""
+    """The batch layout of one sensor key: its frames, the largest area count of any domain, the dtype, and whether
+    image values stay uint8 for the device. A layout, not a sensor: the sensor it lays out is ``sensor``."""
 
+    sensor: TactileSensor
     frames: int
     areas: int
-    shape: tuple[int, ...]
     dtype: str
     on_device: bool
+
+
+def _sensor_of(sample: dict, name: str) -> TactileSensor:
+    """The sensor of group ``name`` of one sample (values (T, N, *shape))."""
+    shape = sample[f"tactile/{name}"].shape[2:]
+    return TactileSensor(str(sample[f"tactile_sensor/{name}"]), str(sample[f"tactile_type/{name}"]), shape)
 
 
 def _groups_by_key(sample: dict) -> dict[str, list[str]]:
@@ -58,11 +65,7 @@ def _groups_by_key(sample: dict) -> dict[str, list[str]]:
     names = sorted(k.split("/", 1)[1] for k in sample if k.startswith("tactile/"))
     names.sort(key=lambda n: (not n.startswith("right_"), n))
     for n in names:
-        arr = sample[f"tactile/{n}"]
-        key = make_tokenizer_key(
-            str(sample[f"tactile_sensor/{n}"]), str(sample[f"tactile_type/{n}"]), arr.shape[2:]
-        )
-        out.setdefault(key, []).append(n)
+        out.setdefault(_sensor_of(sample, n).key, []).append(n)
     return out
 
 
@@ -76,21 +79,15 @@ def build_schema(
         for key, names in _groups_by_key(s).items():
             arrs = [s[f"tactile/{n}"] for n in names]
             slot = TactileSlot(
+                _sensor_of(s, names[0]),
                 arrs[0].shape[0],
                 sum(a.shape[1] for a in arrs),
-                tuple(arrs[0].shape[2:]),
                 str(arrs[0].dtype),
                 f"tactile_affine/{names[0]}" in s,
             )
             old = tactile.get(key)
-            if old is not None and (old.frames, old.shape, old.dtype) != (
-                slot.frames,
-                slot.shape,
-                slot.dtype,
-            ):
-                raise DataError(
-                    f"tactile key {key}: domains disagree on frames/shape/dtype ({old} vs {slot})"
-                )
+            if old is not None and (old.frames, old.dtype) != (slot.frames, slot.dtype):
+                raise DataError(f"tactile key {key}: domains disagree on frames/dtype ({old} vs {slot})")
             tactile[key] = slot if old is None or slot.areas > old.areas else old
         for k, v in s.items():
             if k.startswith("images/"):
@@ -119,7 +116,7 @@ def stack_device_batches(
         first = {k: v[0] for k, v in b.items()}
         groups = _groups_by_key(first)
         for key, slot in tactile.items():
-            data = np.zeros((rows, slot.frames, slot.areas, *slot.shape), dtype=slot.dtype)
+            data = np.zeros((rows, slot.frames, slot.areas, *slot.sensor.shape), dtype=slot.dtype)
             area = np.full((rows, slot.areas), -1, dtype=np.int32)
             names = groups.get(key, [])
             pos = 0
@@ -137,7 +134,7 @@ def stack_device_batches(
                 aff = (
                     b[f"tactile_affine/{names[0]}"]
                     if names
-                    else np.zeros((rows, 2, slot.shape[-1]), np.float32)
+                    else np.zeros((rows, 2, slot.sensor.shape[-1]), np.float32)
                 )
                 clip = b[f"tactile_clip/{names[0]}"] if names else np.zeros(rows, np.float32)
                 out.setdefault(f"tactile_affine/{key}", []).append(aff)

@@ -15,6 +15,10 @@ adds 24, giving 48 slots.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
+
 from ftp1_jax.embodiment.rotation import matrix_to_pose9
 from ftp1_jax.embodiment.rotation import matrix_to_rot6d
 from ftp1_jax.embodiment.rotation import matrix_to_rotvec
@@ -58,6 +62,7 @@ __all__ = [
     "rotvec_to_matrix",
     "rotvec_to_rot6d",
     "tactile_slot",
+    "tactile_slots",
 ]
 
 ACTION_DIM = 120
@@ -132,8 +137,15 @@ def hand_dim(side: str, faas_slot: int) -> int:
 
 def tactile_slot(side: str, area: int) -> int:
     """Global tactile slot (0..47) of per-hand function area ``area`` (0..23) on ``side``."""
-    if not 0 <= area < AREAS_PER_HAND:
-        raise ValueError(f"tactile_slot: area must be in 0..23, found {area}")
+    return int(tactile_slots(side, [area])[0])
+
+
+def tactile_slots(side: str, areas: Sequence[int] | np.ndarray) -> np.ndarray:
+    """Global tactile slots (N,) int32 of per-hand function areas (N,) (0..23) on ``side``: the left hand adds
+    ``LEFT_OFFSET`` (the one place that offset is applied)."""
+    a = np.asarray(areas).astype(np.int32).reshape(-1)
+    if a.size and (a.min() < 0 or a.max() >= AREAS_PER_HAND):
+        raise ValueError(f"tactile_slot: area must be in 0..23, found {a.tolist()}")
     if side not in SIDE_OFFSETS:
         raise ValueError(f"tactile_slot: side must be 'right' or 'left', found {side!r}")
-    return area + (LEFT_OFFSET if side == "left" else 0)
+    return a + (LEFT_OFFSET if side == "left" else 0)

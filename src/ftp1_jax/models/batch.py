@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.observation import TactileGroup
@@ -73,15 +74,6 @@ def observation_from_batch(
     return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
 
 
-def _parse_tactile_key(key: str, values: np.ndarray) -> tuple[str, str, tuple[int, ...]]:
-    """(sensor, type, per-area shape) of a batch's ``tactile/<key>`` array (R, T, N, *D)."""
-    shape = tuple(int(d) for d in np.shape(values)[3:])
-    suffix = "_" + "_".join(str(d) for d in shape)
-    head = key[: -len(suffix)] if key.endswith(suffix) else key
-    sensor, _, ttype = head.rpartition("_")
-    return sensor or head, ttype, shape
-
-
 def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:
     """Host-side check of a trainer batch against the model, before anything is compiled.
 
@@ -111,7 +103,13 @@ def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:
         key = name.split("/", 1)[1]
         if key in model_keys:
             continue
-        sensor, ttype, shape = _parse_tactile_key(key, batch[name])
+        shape = tuple(int(d) for d in np.shape(batch[name])[3:])  # (R, T, N, *D)
+        try:
+            found = TactileSensor.from_key(key, shape)
+        except ValueError as err:
+            problems.append(f"the data's {name} names no sensor: {err}")
+            continue
+        sensor, ttype = found.sensor, found.type
         same = [s for s in cfg.tactile_sensors if s.sensor == sensor]
         entry = f'{{ sensor = "{sensor}", type = "{ttype}", shape = {list(shape)} }}'
         if same:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
 from ftp1_jax.models.lora import LoRAConfig
@@ -29,18 +30,9 @@ T3_KEYS = ("width", "num_heads", "mlp_dim", "encoder_depth", "trunk_depth", "pat
 T3_OPTIONAL_KEYS = ("trunk_num_heads", "trunk_mlp_dim")
 
 
-@dataclasses.dataclass(frozen=True)
-class TactileSensorConfig:
-    """One tactile encoder: sensor name, type (image|matrix|state|binary) and per-area shape."""
-
-    sensor: str
-    type: str
-    shape: tuple[int, ...]
-
-    @property
-    def key(self) -> str:
-        """FTP-1's tokenizer key ``{sensor}_{type}_{d1}_{d2}...``."""
-        return f"{self.sensor}_{self.type}_{'_'.join(str(d) for d in self.shape)}"
+# The model's tactile encoders are ``embodiment.schema.TactileSensor``s; ``TactileSensorConfig`` is the name older
+# imports use for that one type.
+TactileSensorConfig = TactileSensor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +64,7 @@ class ModelConfig:
     # for tactile_vla) and the T3 image-encoder geometry (keys in T3_KEYS; the trunk takes the encoder's heads and
     # MLP width unless the optional trunk_num_heads / trunk_mlp_dim say otherwise, as FTP-1's
     # tactile_tokenizer_config.t3 allows).
-    tactile_sensors: tuple[TactileSensorConfig, ...] = ()
+    tactile_sensors: tuple[TactileSensor, ...] = ()
     tactile_token_dim: int | None = None
     t3: dict = dataclasses.field(
         default_factory=lambda: {
@@ -95,10 +87,7 @@ class ModelConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
         sensors = tuple(
-            s
-            if isinstance(s, TactileSensorConfig)
-            else TactileSensorConfig(s["sensor"], s["type"], tuple(s["shape"]))
-            for s in self.tactile_sensors
+            TactileSensor.from_dict(s, where="model config tactile_sensors") for s in self.tactile_sensors
         )
         object.__setattr__(self, "tactile_sensors", sensors)
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
@@ -207,9 +196,7 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
-        out["tactile_sensors"] = [
-            dict(sensor=s.sensor, type=s.type, shape=list(s.shape)) for s in self.tactile_sensors
-        ]
+        out["tactile_sensors"] = [s.to_dict() for s in self.tactile_sensors]
         out["image_keys"] = list(self.image_keys)
         return out
 

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.models import tactile as tactile_lib
 from ftp1_jax.models.tactile_encoders import StateEncoder
 
@@ -23,7 +24,7 @@ def bank_config(cfg) -> tactile_lib.TactileBankConfig:
     t3 = cfg.t3
     return tactile_lib.TactileBankConfig(
         token_dim=cfg.tactile_width,
-        specs=tactile_lib.specs_from_list((s.sensor, s.type, s.shape) for s in cfg.tactile_sensors),
+        specs=unique_sensors(cfg.tactile_sensors),
         fourier_dim=cfg.fourier_dim,
         patch_size=t3["patch"],
         image_encoder=tactile_lib.ViTGeometry(

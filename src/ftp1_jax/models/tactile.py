@@ -21,17 +21,19 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Iterable
 from collections.abc import Mapping
-from collections.abc import Sequence
 from typing import Any
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ftp1_jax.embodiment.schema import TactileGroupSpec
+from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.schema import image_hwc
+from ftp1_jax.embodiment.schema import parse_tactile_input_config
+from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS  # 2 hands x 24 areas; left ids +24
 from ftp1_jax.models.tactile_encoders import ArrayEncoder
 from ftp1_jax.models.tactile_encoders import BinaryEncoder
@@ -41,43 +43,9 @@ from ftp1_jax.models.tactile_encoders import UnifiedProj
 from ftp1_jax.models.vit import ENCODER_LN_EPS
 from ftp1_jax.models.vit import T3SensorEncoder
 
-TACTILE_TYPES = ("image", "matrix", "state", "binary")
-
 # --------------------------------------------------------------------------------------------------
-# Specs and config
+# Config
 # --------------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class TactileSpec:
-    """One tokenizer: sensor name, encoder type and per-area shape (without T and N)."""
-
-    sensor: str
-    type: str
-    shape: tuple[int, ...]
-
-    def __post_init__(self):
-        if self.type not in TACTILE_TYPES:
-            raise ValueError(
-                f"TactileSpec {self.sensor}: type must be one of {TACTILE_TYPES}, found {self.type!r}"
-            )
-        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
-        if not self.shape:
-            raise ValueError(f"TactileSpec {self.sensor}/{self.type}: empty per-area shape")
-
-    @property
-    def key(self) -> str:
-        """FTP-1 tokenizer key ``f"{sensor}_{type}_{'_'.join(shape)}"``."""
-        return f"{self.sensor}_{self.type}_{'_'.join(str(s) for s in self.shape)}"
-
-
-@dataclasses.dataclass(frozen=True)
-class TactileEntry:
-    """One ``tactile_input_config_file.json`` entry: a tactile key of one domain."""
-
-    spec: TactileSpec
-    function_areas: tuple[int, ...]
-    history: int  # T of the config shape [T, N, *D]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,11 +63,11 @@ class TactileBankConfig:
     """Everything needed to build a :class:`TactileEncoderBank`.
 
     Defaults are FTP-1's released sizes (T3 medium: E 768, encoder depth 3, trunk depth 9, 12 heads).
-    ``domains`` optionally keeps the ``tactile_input_config_file.json`` entries for key resolution.
+    ``domains`` optionally keeps the ``tactile_input_config_file.json`` groups for key resolution.
     """
 
     token_dim: int
-    specs: tuple[TactileSpec, ...]
+    specs: tuple[TactileSensor, ...]
     num_slots: int = NUM_TACTILE_SLOTS
     fourier_dim: int = 8
     fourier_min_period: float = 1e-3
@@ -109,7 +77,7 @@ class TactileBankConfig:
     image_encoder: ViTGeometry = ViTGeometry(768, 3, 12, 3072)
     trunk: ViTGeometry = ViTGeometry(768, 9, 12, 3072)
     shared_trunk: bool = False  # build the shared image trunk even when no key is an image
-    domains: Mapping[str, Mapping[str, TactileEntry]] = dataclasses.field(
+    domains: Mapping[str, Mapping[str, TactileGroupSpec]] = dataclasses.field(
         default_factory=dict, hash=False, compare=False
     )
 
@@ -128,60 +96,27 @@ class TactileBankConfig:
         """Whether the bank holds ``shared_image_trunk`` (some image key, or ``shared_trunk=True``)."""
         return self.has_image or self.shared_trunk
 
-    def spec(self, key: str) -> TactileSpec:
+    def spec(self, key: str) -> TactileSensor:
+        """The sensor of tokenizer key ``key``."""
         for s in self.specs:
             if s.key == key:
                 return s
         raise KeyError(f"unknown tactile tokenizer key {key!r}; this bank has {[s.key for s in self.specs]}")
 
-    def resolve(self, domain: str, tactile_key: str, sensor: str | None = None) -> TactileEntry:
-        """The entry of ``tactile_key`` (e.g. ``right_tactile_gripper``) in ``domain``."""
+    def resolve(self, domain: str, tactile_key: str, sensor: str | None = None) -> TactileGroupSpec:
+        """The group ``tactile_key`` (e.g. ``right_tactile_gripper``) of ``domain``."""
         if domain not in self.domains:
             raise KeyError(f"unknown tactile domain {domain!r}; known: {sorted(self.domains)}")
         entries = self.domains[domain]
         if tactile_key not in entries:
             raise KeyError(f"domain {domain!r} has no tactile key {tactile_key!r}; it has {sorted(entries)}")
         entry = entries[tactile_key]
-        if sensor is not None and entry.spec.sensor != sensor:
+        if sensor is not None and entry.sensor.sensor != sensor:
             raise KeyError(
-                f"domain {domain!r} tactile key {tactile_key!r}: config sensor {entry.spec.sensor!r}, "
+                f"domain {domain!r} tactile key {tactile_key!r}: config sensor {entry.sensor.sensor!r}, "
                 f"batch names {sensor!r}"
             )
         return entry
-
-
-def specs_from_list(items: Iterable[tuple[str, str, Sequence[int]] | TactileSpec]) -> tuple[TactileSpec, ...]:
-    """Plain (sensor, type, per_area_shape) triples -> unique specs in first-seen order."""
-    out: dict[str, TactileSpec] = {}
-    for item in items:
-        spec = (
-            item if isinstance(item, TactileSpec) else TactileSpec(str(item[0]), str(item[1]), tuple(item[2]))
-        )
-        out.setdefault(spec.key, spec)
-    return tuple(out.values())
-
-
-def parse_tactile_input_config(
-    config: Mapping[str, Any], where: str = "tactile_input_config_file.json"
-) -> dict[str, dict[str, TactileEntry]]:
-    """FTP-1 ``{domain: {tactile_key: {shape [T,N,*D], function_areas, sensor, type}}}`` -> entries."""
-    domains: dict[str, dict[str, TactileEntry]] = {}
-    for domain, keys in config.items():
-        domains[domain] = {}
-        for tactile_key, entry in keys.items():
-            loc = f"{where}: {domain}/{tactile_key}"
-            missing = [f for f in ("shape", "function_areas", "sensor", "type") if f not in entry]
-            if missing:
-                raise ValueError(f"{loc}: missing fields {missing}")
-            shape = tuple(int(s) for s in entry["shape"])
-            if len(shape) < 3:
-                raise ValueError(f"{loc}: shape must be [T, N, *D], found {list(shape)}")
-            areas = tuple(int(a) for a in entry["function_areas"])
-            if len(areas) != shape[1]:
-                raise ValueError(f"{loc}: {len(areas)} function_areas for N={shape[1]} areas")
-            spec = TactileSpec(str(entry["sensor"]), str(entry["type"]), shape[2:])
-            domains[domain][tactile_key] = TactileEntry(spec, areas, shape[0])
-    return domains
 
 
 def bank_config_from_tactile_input_config(
@@ -189,7 +124,7 @@ def bank_config_from_tactile_input_config(
 ) -> TactileBankConfig:
     """Build a :class:`TactileBankConfig` from FTP-1's ``tactile_input_config_file.json`` content."""
     domains = parse_tactile_input_config(config)
-    specs = specs_from_list(e.spec for d in domains.values() for e in d.values())
+    specs = unique_sensors(g.sensor for d in domains.values() for g in d.values())
     return TactileBankConfig(token_dim=token_dim, specs=specs, domains=domains, **overrides)
 
 
@@ -214,18 +149,6 @@ class TactileGroup:
 
     def __iter__(self):
         return iter((self.key, self.values, self.areas, self.present))
-
-
-def image_hwc(shape: Sequence[int]) -> tuple[tuple[int, int], int, Literal["hwc", "chw", "hw"]]:
-    """Per-area image shape -> ((H, W), channels, layout); (3, H, W) is channels-first as in FTP-1."""
-    shape = tuple(shape)
-    if len(shape) == 2:
-        return (shape[0], shape[1]), 1, "hw"
-    if len(shape) == 3 and shape[0] == 3:
-        return (shape[1], shape[2]), 3, "chw"
-    if len(shape) == 3:
-        return (shape[0], shape[1]), shape[2], "hwc"
-    raise ValueError(f"image tactile shape must be (H, W), (H, W, C) or (3, H, W), found {shape}")
 
 
 class TactileEncoderBank(nnx.Module):
@@ -418,7 +341,7 @@ def groups_from_batch(
     for tactile_key, values in tactiles.items():
         entry = config.resolve(domain, tactile_key)
         values = jnp.asarray(values)
-        shape = entry.spec.shape
+        shape = entry.sensor.shape
         if values.ndim == len(shape) + 3:
             if values.shape[1] != 1:
                 raise NotImplementedError(
@@ -436,5 +359,5 @@ def groups_from_batch(
         a = jnp.asarray(areas[tactile_key], jnp.int32)
         b = values.shape[0]
         p = jnp.ones((b,), bool) if present is None else jnp.asarray(present, bool)
-        groups[tactile_key] = TactileGroup(entry.spec.key, values, a, p)
+        groups[tactile_key] = TactileGroup(entry.sensor.key, values, a, p)
     return groups

@@ -22,6 +22,8 @@ from typing import Any
 
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.embodiment.schema import TactileGroupSpec
+from ftp1_jax.embodiment.schema import parse_tactile_input_config
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.shared import params_io
 
@@ -42,7 +44,7 @@ class CheckpointAssets:
       kind: ``policy`` | ``export`` | ``train_step``.
       config: the model config saved with the checkpoint.
       norm_stats: {domain: [per-domain NormStats, shared NormStats]}.
-      tactile_config: {domain: {group name: {"shape", "function_areas", "sensor", "type"}}} (may be empty).
+      tactile_groups: {domain: {group name: TactileGroupSpec}} from the tactile input config (may be empty).
       data: data settings used by the transforms: ``image_size`` (h, w), ``use_domain_condition``.
       tokenizer_path: a sentencepiece model found in the assets, or None.
     """
@@ -51,7 +53,7 @@ class CheckpointAssets:
     kind: str
     config: ModelConfig
     norm_stats: dict[str, list[norm_lib.NormStats]]
-    tactile_config: dict[str, dict[str, Any]]
+    tactile_groups: dict[str, dict[str, TactileGroupSpec]]
     data: dict[str, Any]
     tokenizer_path: pathlib.Path | None
 
@@ -152,10 +154,14 @@ def _export_norm_stats(path: pathlib.Path) -> dict[str, list[norm_lib.NormStats]
     return _export_norm_stats_from(_read_json(path), path)
 
 
-def _tactile_config(assets: pathlib.Path) -> dict[str, dict[str, Any]]:
+def _tactile_groups(assets: pathlib.Path) -> dict[str, dict[str, TactileGroupSpec]]:
+    """The groups of ``assets/tactile_input_config(_file).json`` per domain, or {} when there is none."""
     for name in TACTILE_CONFIG_FILES:
         if (assets / name).is_file():
-            return dict(_read_json(assets / name))
+            try:
+                return parse_tactile_input_config(_read_json(assets / name), str(assets / name))
+            except ValueError as err:
+                raise CheckpointError(str(err)) from err
     return {}
 
 
@@ -194,7 +200,7 @@ def resolve_checkpoint(checkpoint_dir: str | os.PathLike) -> CheckpointAssets:
             "policy",
             cfg,
             _policy_norm_stats(assets, train_cfg),
-            _tactile_config(assets),
+            _tactile_groups(assets),
             _data_settings(data, cfg),
             _tokenizer_in(assets),
         )
@@ -212,7 +218,7 @@ def resolve_checkpoint(checkpoint_dir: str | os.PathLike) -> CheckpointAssets:
         cfg = _model_config(config["model"], assets)
         data = config.get("data", {}) if isinstance(config.get("data"), Mapping) else {}
         return CheckpointAssets(
-            root, kind, cfg, stats, _tactile_config(assets), _data_settings(data, cfg), _tokenizer_in(assets)
+            root, kind, cfg, stats, _tactile_groups(assets), _data_settings(data, cfg), _tokenizer_in(assets)
         )
     if (root / "export" / "export.json").is_file():
         return resolve_checkpoint(root / "export")

@@ -33,8 +33,10 @@ from flax import nnx
 
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.embodiment.schema import TactileGroupSpec
+from ftp1_jax.embodiment.schema import match_sensor
+from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS
 from ftp1_jax.models.config import ModelConfig
-from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.lora import merge_lora_params
 from ftp1_jax.models.observation import Observation
@@ -62,71 +64,38 @@ INT_DTYPES = ("int32", "int64")
 # tactile groups
 
 
-@dataclasses.dataclass(frozen=True)
-class _Group:
-    """A tactile group resolved against the model: its encoder and default areas."""
-
-    name: str
-    encoder: TactileSensorConfig
-    areas: tuple[int, ...]
-    required: bool
-
-
-def find_encoder(
-    cfg: ModelConfig,
-    sensor: str,
-    ttype: str | None = None,
-    shape: Sequence[int] | None = None,
-    *,
-    where: str = "",
-) -> TactileSensorConfig:
-    """The model's tactile encoder for ``sensor`` (and ``ttype``; ``shape`` breaks ties between encoders)."""
-    found = [s for s in cfg.tactile_sensors if s.sensor == sensor and (ttype is None or s.type == ttype)]
-    if not found:
-        raise ValueError(
-            f"{where}: the model has no tactile encoder for sensor {sensor!r}"
-            + (f" of type {ttype!r}" if ttype else "")
-            + f"; its encoders: {[s.key for s in cfg.tactile_sensors]}"
-        )
-    if len(found) > 1 and shape is not None:
-        exact = [s for s in found if tuple(s.shape) == tuple(shape)]
-        found = exact or found
-    if len(found) > 1:
-        raise ValueError(
-            f"{where}: sensor {sensor!r} matches several encoders {[s.key for s in found]}; send areas of one "
-            "of their shapes"
-        )
-    return found[0]
-
-
 def _resolve_groups(
-    cfg: ModelConfig, layout: robots_lib.RobotLayout, tactile_config: Mapping[str, Any], domain: str
-) -> tuple[_Group, ...] | None:
-    """The groups the policy accepts, or None (any group: no layout groups and no tactile config)."""
+    cfg: ModelConfig,
+    layout: robots_lib.RobotLayout,
+    tactile_groups: Mapping[str, Mapping[str, TactileGroupSpec]],
+    domain: str,
+) -> tuple[TactileGroupSpec, ...] | None:
+    """The groups the policy accepts, each with the model's encoder as its sensor, or None (any group: no layout
+    groups and no tactile config). The robot's groups come first; else the checkpoint's groups of ``domain``,
+    all optional (a missing group leaves its slots empty). An optional robot group the checkpoint cannot
+    encode is not offered."""
     if not cfg.has_tactile:
         return ()
-    if layout.tactile is not None:
-        groups = []
-        for g in layout.tactile:
-            try:
-                enc = find_encoder(cfg, g.sensor, g.type, where=f"robot {layout.name!r} group {g.name!r}")
-            except ValueError:
-                if g.required:
-                    raise
-                continue  # an optional group the checkpoint cannot encode is not offered
-            groups.append(_Group(g.name, enc, g.areas, g.required))
-        return tuple(groups)
-    entries = tactile_config.get(domain)
-    if not entries:
-        return None
+    declared = layout.tactile
+    if declared is None:
+        declared = tuple(tactile_groups.get(domain, {}).values())
+        if not declared:
+            return None
+        where = f"tactile config of domain {domain!r}"
+    else:
+        where = f"robot {layout.name!r}"
     groups = []
-    for name, e in entries.items():
-        where = f"tactile config of domain {domain!r}, group {name!r}"
-        shape = tuple(e.get("shape", ()))[2:]
-        enc = find_encoder(cfg, e["sensor"], e.get("type"), shape or None, where=where)
-        offset = 24 if name.startswith("left") else 0
-        areas = tuple(int(a) + offset for a in e["function_areas"])
-        groups.append(_Group(name, enc, areas, False))  # a missing group leaves its slots empty
+    for g in declared:
+        s = g.sensor
+        try:
+            enc = match_sensor(
+                cfg.tactile_sensors, s.sensor, s.type, s.shape, where=f"{where} group {g.name!r}"
+            )
+        except ValueError:
+            if g.required or layout.tactile is None:
+                raise
+            continue
+        groups.append(dataclasses.replace(g, sensor=enc))
     return tuple(groups)
 
 
@@ -156,7 +125,7 @@ class Policy:
         seed: int = 0,
         image_size: tuple[int, int] | None = None,
         use_domain_condition: bool = False,
-        tactile_config: Mapping[str, Any] | None = None,
+        tactile_groups: Mapping[str, Mapping[str, TactileGroupSpec]] | None = None,
         metadata: Mapping[str, Any] | None = None,
         unroll: int | bool = 1,
         precompute: bool = True,
@@ -177,7 +146,7 @@ class Policy:
         self._tokenizer = tokenizer
         self._graphdef, self._state = nnx.split(model)
         self._rng = jax.random.key(seed)
-        self._groups = _resolve_groups(cfg, self.layout, tactile_config or {}, domain)
+        self._groups = _resolve_groups(cfg, self.layout, tactile_groups or {}, domain)
         cams = self.layout.cameras
         if cams is None:
             cams = tuple((k[:-2] if k.endswith("_0") else k, k) for k in cfg.image_keys)
@@ -242,7 +211,7 @@ class Policy:
             (self.cfg.action_horizon, self.cfg.action_dim), FLOAT_DTYPES, required=False
         )
         for g in self._groups or ():
-            n, enc = len(g.areas), g.encoder
+            n, enc = len(g.areas), g.sensor
             shape = (n, None, None, 3) if enc.type == "image" and len(enc.shape) == 3 else (n, *enc.shape)
             if enc.type == "image" and len(enc.shape) == 2:
                 shape = (n, None, None)
@@ -256,7 +225,7 @@ class Policy:
         return PolicyInputSpec(fields=fields, allow_extra=self._groups is None)
 
     def _make_metadata(self, extra: Mapping[str, Any]) -> dict:
-        groups = None if self._groups is None else {g.name: g.encoder.key for g in self._groups}
+        groups = None if self._groups is None else {g.name: g.sensor.key for g in self._groups}
         return {
             "policy": "ftp1_jax.policies.policy.Policy",
             "model_variant": self.cfg.variant,
@@ -322,14 +291,16 @@ class Policy:
             ttype = flat.get(f"tactile_type/{name}")
             ttype = None if ttype is None else str(np.asarray(ttype).reshape(-1)[0])
             if name in resolved:
-                enc, default_areas = resolved[name].encoder, resolved[name].areas
+                enc, default_areas = resolved[name].sensor, resolved[name].areas
             else:
                 if sensor is None:
                     raise ValueError(
                         f"{where}: 'tactile_sensor/{name}' is required for a group the policy does not know"
                     )
                 shape = values.shape[1:]
-                enc = find_encoder(self.cfg, sensor, ttype, shape if ttype != "image" else None, where=where)
+                enc = match_sensor(
+                    self.cfg.tactile_sensors, sensor, ttype, shape if ttype != "image" else None, where=where
+                )
                 default_areas = None
             if ttype is not None and ttype != enc.type:
                 raise ValueError(
@@ -345,9 +316,10 @@ class Policy:
                 raise ValueError(
                     f"{where}: expected {areas.size} areas (one per slot {areas.tolist()}) on axis 0, found shape {values.shape}"
                 )
-            if areas.min() < 0 or areas.max() >= 48:
+            if areas.min() < 0 or areas.max() >= NUM_TACTILE_SLOTS:
                 raise ValueError(
-                    f"observation key 'tactile_area/{name}': slots must be in 0..47, found {areas.tolist()}"
+                    f"observation key 'tactile_area/{name}': slots must be in 0..{NUM_TACTILE_SLOTS - 1}, "
+                    f"found {areas.tolist()}"
                 )
             if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
                 raise ValueError(f"{where}: non-finite values")
@@ -566,6 +538,6 @@ def create_trained_policy(
         seed=seed,
         image_size=assets.data["image_size"],
         use_domain_condition=assets.data["use_domain_condition"],
-        tactile_config=assets.tactile_config,
+        tactile_groups=assets.tactile_groups,
         metadata={"checkpoint": str(assets.root), "checkpoint_kind": assets.kind, "domains": assets.domains},
     )

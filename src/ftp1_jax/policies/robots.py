@@ -27,40 +27,16 @@ from typing import Any
 
 import numpy as np
 
+from ftp1_jax.data.sensors import get_sensor
+from ftp1_jax.data.sensors import has_sensor
 from ftp1_jax.embodiment import unified
+from ftp1_jax.embodiment.schema import TactileGroupSpec
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 from ftp1_jax.shared.presets import preset_names
 
 UNIFIED_DIM = unified.ACTION_DIM
-
-
-@dataclasses.dataclass(frozen=True)
-class TactileGroupSpec:
-    """One tactile group a robot provides.
-
-    Attributes:
-      name: observation group name (``tactile/<name>``), e.g. ``right_tactile_gelsight``.
-      sensor: sensor name (the model's encoder is found by sensor and type).
-      areas: default function-area slots (0..47, left hand = per-hand area + 24), one per area row.
-      type: ``image|matrix|state|binary``, or None to take it from the model's encoder for ``sensor``.
-      required: whether the observation must carry the group.
-    """
-
-    name: str
-    sensor: str
-    areas: tuple[int, ...]
-    type: str | None = None
-    required: bool = True
-
-    def __post_init__(self) -> None:
-        areas = tuple(int(a) for a in self.areas)
-        bad = [a for a in areas if not 0 <= a < unified.NUM_TACTILE_SLOTS]
-        if not areas or bad:
-            raise ValueError(
-                f"tactile group {self.name!r}: expected areas in 0..{unified.NUM_TACTILE_SLOTS - 1}, found {list(areas)}"
-            )
-        object.__setattr__(self, "areas", areas)
 
 
 def _dims(values: Any, what: str, where: str) -> tuple[int, ...]:
@@ -141,7 +117,7 @@ class RobotLayout:
     def from_dict(cls, d: Mapping[str, Any], *, where: str = "robot layout") -> RobotLayout:
         """Build from a TOML-style dict: ``name``, ``state_dims``, ``action_dims``, ``relative_dims``,
         ``state_constants`` ({dim: value}), ``cameras`` ({obs name: model key}), ``[[tactile]]`` tables
-        (name, sensor, areas, type, required), ``ignored_keys``. Dim lists may hold ``"a:b"`` ranges."""
+        (``tactile_group_from_dict``), ``ignored_keys``. Dim lists may hold ``"a:b"`` ranges."""
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
@@ -156,10 +132,38 @@ class RobotLayout:
             d["cameras"] = tuple(dict(d["cameras"]).items())
         if d.get("tactile") is not None:
             d["tactile"] = tuple(
-                g if isinstance(g, TactileGroupSpec) else TactileGroupSpec(**g) for g in d["tactile"]
+                g if isinstance(g, TactileGroupSpec) else tactile_group_from_dict(g, where=where)
+                for g in d["tactile"]
             )
         d.setdefault("name", where)
         return cls(**d)
+
+
+def tactile_group_from_dict(d: Mapping[str, Any], *, where: str = "robot layout") -> TactileGroupSpec:
+    """A ``[[tactile]]`` table -> ``TactileGroupSpec``: ``name``, ``sensor`` (a name), ``areas`` (slots 0..47, the
+    left hand's per-hand area + 24), optional ``required`` (default true), ``type`` and ``shape``. Type and
+    shape default to the sensor registry's (``configs/sensors/<sensor>.json``); the policy then serves the
+    checkpoint's encoder of that sensor and type (``schema.match_sensor``), resizing image areas to it."""
+    d = dict(d)
+    known = {"name", "sensor", "areas", "required", "type", "shape"}
+    missing, unknown = sorted({"name", "sensor", "areas"} - set(d)), sorted(set(d) - known)
+    if missing or unknown:
+        raise ValueError(
+            f"{where}: tactile group {d.get('name')!r}: missing fields {missing}, unknown fields {unknown}; "
+            f"known: {sorted(known)}"
+        )
+    name = str(d["sensor"])
+    if "type" not in d or "shape" not in d:
+        if not has_sensor(name):
+            raise ValueError(
+                f"{where}: tactile group {d['name']!r}: sensor {name!r} is not in the sensor registry; give its "
+                "type and shape in the table, or add configs/sensors/" + name + ".json"
+            )
+        reg = get_sensor(name)
+        d.setdefault("type", reg.type)
+        d.setdefault("shape", reg.shape)
+    sensor = TactileSensor(name, str(d["type"]), tuple(d["shape"]))
+    return TactileGroupSpec(str(d["name"]), sensor, tuple(d["areas"]), required=bool(d.get("required", True)))
 
 
 def expand_dims(values: Any, where: str) -> tuple[int, ...]:

@@ -19,8 +19,8 @@ import numpy as np
 
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.data.resize import resize_linear
-from ftp1_jax.models.config import TactileSensorConfig
-from ftp1_jax.models.tactile import image_hwc
+from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.schema import image_hwc
 
 
 def format_prompt(text: str, *, domain: str | None = None, use_domain_condition: bool = False) -> str:
@@ -45,7 +45,7 @@ def resize_camera(image: np.ndarray, size: tuple[int, int], where: str) -> np.nd
     return np.ascontiguousarray(img)
 
 
-def prepare_tactile(values: np.ndarray, encoder: TactileSensorConfig, where: str) -> np.ndarray:
+def prepare_tactile(values: np.ndarray, encoder: TactileSensor, where: str) -> np.ndarray:
     """Raw group values (N, *D) -> (N, *encoder.shape) in their dtype.
 
     Image encoders: areas (H, W) or (H, W, 3) are made 3-channel when the encoder has 3 channels and resized
