@@ -80,7 +80,7 @@ def test_cached_reader_gives_identical_samples(tmp_path, tactile_size, on_device
     for arr in reader._arrays.values():
         assert len(arr._cache) <= arr._cache_size
         assert len(arr._spares) <= 1
-    assert len(src._affine_cache) == (1 if on_device else 0)
+    assert len(src.transforms.inputs[-1].affine_cache) == (1 if on_device else 0)
 
 
 def test_read_range_is_fresh_and_unaffected_by_buffer_reuse(tmp_path):

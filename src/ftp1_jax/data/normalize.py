@@ -40,9 +40,12 @@ _CORRUPT_STD = 1000.0
 _CORRUPT_MEAN = 1e6
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class NormStats:
-    """One stats file. ``params`` values are float64 arrays (or the strings ``ignore`` / ``image_norm``)."""
+    """One stats file. ``params`` values are float64 arrays (or the strings ``ignore`` / ``image_norm``).
+
+    Two are equal when their statistics are (``source``, where they were read from, does not count), so transforms
+    holding them compare by value (``data.transforms``)."""
 
     norm_type: str
     norm_time_dim: bool
@@ -50,6 +53,14 @@ class NormStats:
     norm_dim: dict[str, Any]
     data_dim: dict[str, Any]
     source: str = ""
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, NormStats):
+            return NotImplemented
+        return (
+            (self.norm_type, self.norm_time_dim, self.norm_dim, self.data_dim)
+            == (other.norm_type, other.norm_time_dim, other.norm_dim, other.data_dim)
+        ) and _tree_equal(self.params, other.params)
 
     @classmethod
     def from_json(cls, payload: dict, *, source: str = "", sanitize: bool = True) -> NormStats:
@@ -99,6 +110,20 @@ class NormStats:
     @classmethod
     def empty(cls, norm_type: str = "zscore", norm_time_dim: bool = False) -> NormStats:
         return cls(norm_type, norm_time_dim, {}, {}, {})
+
+
+def _tree_equal(a: Any, b: Any) -> bool:
+    """Nested dicts of arrays / strings, compared leaf by leaf (arrays: same shape and values)."""
+    if isinstance(a, dict) or isinstance(b, dict):
+        return (
+            isinstance(a, dict)
+            and isinstance(b, dict)
+            and a.keys() == b.keys()
+            and all(_tree_equal(a[k], b[k]) for k in a)
+        )
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    return a == b
 
 
 def _to_arrays(value: Any) -> Any:

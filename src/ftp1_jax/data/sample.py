@@ -11,6 +11,10 @@
   left hand); ``tactile_sensor`` / ``tactile_type`` ``{key: str}``;
 - ``prompt`` (str).
 
+It is ``read_example`` (the frame as stored, as a flat example) followed by ``sample_transforms`` (the prompt
+format, camera resize and tactile image resize of ``data.transforms``: the transform objects the data pipeline
+and the policy share).
+
 Representations (FTP-1's names): pose reps ``relative`` (released), ``abs``, ``rel`` (legacy), ``delta``;
 joint reps ``abs``/``absolute``, ``relative``, ``mix`` (arm and hand relative except FAAS slot 28, which
 stays absolute; supplementary absolute). See ``docs/data.md`` and ``FTP1_DATA_CONTRACT.md`` section 3.
@@ -28,7 +32,11 @@ import numpy as np
 from ftp1_jax.data import sensors as sensor_registry
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
-from ftp1_jax.data.resize import resize_linear
+from ftp1_jax.data.transforms import Group
+from ftp1_jax.data.transforms import PrepareTactile
+from ftp1_jax.data.transforms import apply
+from ftp1_jax.data.transforms import group_names
+from ftp1_jax.data.transforms import make_transforms
 from ftp1_jax.data.zarr_io import CAMERA_KEYS
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 from ftp1_jax.embodiment.rotation import matrix_to_pose9
@@ -228,6 +236,7 @@ def _side_block(
     view: _EpisodeView,
     side: str,
     spec: SampleSpec,
+    prepare: PrepareTactile,
     state_idx: np.ndarray,
     tactile_idx: np.ndarray,
     action_idx: np.ndarray,
@@ -341,14 +350,14 @@ def _side_block(
             raise DataError(
                 f"tactile areas must be in 0..23, found {areas.tolist()}: {view.loc(companions['area'], tt)}"
             )
-        if ttype == "image":
-            values = _resize_tactile_images(values, view, key, tt, spec.tactile_image_size)
-        elif ttype not in TACTILE_TYPES:
+        if ttype not in TACTILE_TYPES:
             raise DataError(
                 f"tactile type must be one of {TACTILE_TYPES}, found {ttype!r}: {view.loc(companions['type'], tt)}"
             )
+        # The registry documents a sensor as the loader delivers it: image areas after PrepareTactile.
+        delivered = prepare.target_shape(sensor) if ttype == "image" else None
         try:
-            found = TactileSensor(sensor, ttype, values.shape[2:])
+            found = TactileSensor(sensor, ttype, delivered or values.shape[2:])
         except ValueError as err:
             raise DataError(f"{err}: {view.loc(companions['sensor'], tt)}") from err
         _check_sensor(view, found, spec, key, tt)
@@ -366,27 +375,6 @@ def _side_block(
             )
         mask = mask * usage
     return states, actions, mask, tactile
-
-
-def _resize_tactile_images(
-    values: np.ndarray, view: _EpisodeView, key: str, t: int, size: tuple[int, int]
-) -> np.ndarray:
-    """(T, N, H, W) or (T, N, H, W, 3) -> (T, N, h, w, 3) for ``size`` (h, w) (FTP-1: 224 x 224), OpenCV
-    bilinear per area."""
-    if values.ndim == 4:
-        values = np.repeat(values[..., None], 3, axis=-1)
-    if values.ndim != 5 or values.shape[-1] != 3:
-        raise DataError(
-            f"image tactile areas must be (H, W) or (H, W, 3), found {values.shape[2:]}: {view.loc(key, t)}"
-        )
-    h, w = size
-    if values.shape[2:4] == (h, w):
-        return values  # already at size (``values`` is a fresh array, so no copy is needed)
-    out = np.empty((*values.shape[:2], h, w, 3), dtype=values.dtype)
-    for i in range(values.shape[0]):
-        for j in range(values.shape[1]):
-            out[i, j] = resize_linear(values[i, j], h, w)
-    return out
 
 
 _SENSOR_WARNINGS: set[tuple[str, str]] = set()
@@ -443,9 +431,8 @@ def _expect_shape(view: _EpisodeView, key: str, frame_shape: tuple[int, ...]) ->
         raise DataError(f"expected per-frame shape {frame_shape}, found {tuple(got)}: {view.loc(key)}")
 
 
-def _camera_frame(
-    img: np.ndarray, view: _EpisodeView, key: str, frame: int, size: tuple[int, int]
-) -> np.ndarray:
+def _camera_frame(img: np.ndarray, view: _EpisodeView, key: str, frame: int) -> np.ndarray:
+    """A stored camera frame as (H, W, 3) uint8 (channels-first frames transposed); ``ResizeImages`` sizes it."""
     if img.ndim == 3 and img.shape[0] == 3:
         img = np.transpose(img, (1, 2, 0))
     if img.ndim != 3 or img.shape[2] != 3:
@@ -454,23 +441,23 @@ def _camera_frame(
         )
     if img.dtype != np.uint8:
         raise DataError(f"camera frames must be uint8, found {img.dtype}: {view.loc(key, frame)}")
-    if img.shape[:2] != tuple(size):
-        img = resize_linear(img, size[0], size[1])
-    return np.ascontiguousarray(img)
+    return img
 
 
-def build_raw_sample(
+def read_example(
     reader: ZarrEpisodeReader,
     episode: int,
     step: int,
     spec: SampleSpec,
     *,
-    domain_name: str = "",
     dataset: str | None = None,
     load_images: bool = True,
-) -> RawSample:
-    """The FTP-1 sample at (``episode``, ``step``) of ``reader`` (shapes in the module docstring)."""
+) -> dict[str, Any]:
+    """The frame at (``episode``, ``step``) of ``reader`` as stored, as an example (``data.transforms``): FTP-1's
+    ``ZarrDataset.__getitem__`` before its resizes and prompt format (cameras and image tactile at the stored
+    size, the raw instruction); ``tactile_area/<group>`` are global slots (left + 24)."""
     view = _EpisodeView(reader, episode, dataset)
+    prepare = PrepareTactile(spec.tactile_image_size)
     start, end = view.start, view.end
     if not 0 <= step < end - start:
         raise DataError(f"step outside [0, {end - start}): {view.loc(frames=start + step)}")
@@ -494,7 +481,7 @@ def build_raw_sample(
         for i, f in enumerate(image_idx):
             for cam in cams:
                 img = reader.read_range(cam, int(f), int(f) + 1)[0]
-                images[f"{cam}_{i}"] = _camera_frame(img, view, cam, int(f), spec.image_size)
+                images[f"{cam}_{i}"] = _camera_frame(img, view, cam, int(f))
 
     # Camera frame of frame t.
     cam_proj = np.eye(4)
@@ -508,7 +495,7 @@ def build_raw_sample(
             cam_proj = np.eye(4)
 
     blocks = {
-        side: _side_block(view, side, spec, state_idx, tactile_idx, action_idx, cam_proj, lo, hi)
+        side: _side_block(view, side, spec, prepare, state_idx, tactile_idx, action_idx, cam_proj, lo, hi)
         for side in ("right", "left")
     }
 
@@ -566,28 +553,64 @@ def build_raw_sample(
             mask[int(changed[0]) :] = 0
     else:
         prompt = DEFAULT_PROMPT
-    prompt = prompt.strip()
-    if not prompt.endswith("."):
-        prompt += "."
-    if spec.use_domain_condition:
-        prompt = f"[{domain_name}] {prompt}"
 
-    tactile, areas, sensors_, types = {}, {}, {}, {}
+    example: dict[str, Any] = {
+        "state": state,
+        "actions": actions,
+        "action_mask": mask,
+        "action_real_horizon": real,
+        "prompt": prompt,
+    }
+    example.update({f"images/{k}": v for k, v in images.items()})
     for side in ("right", "left"):
         tac = blocks[side][3]
-        tactile.update(tac["data"])
-        areas.update(tac["area"])
-        sensors_.update(tac["sensor"])
-        types.update(tac["type"])
+        for name, values in tac["data"].items():
+            example[f"tactile/{name}"] = values
+            example[f"tactile_area/{name}"] = tac["area"][name]
+            example[f"tactile_sensor/{name}"] = tac["sensor"][name]
+            example[f"tactile_type/{name}"] = tac["type"][name]
+    return example
+
+
+def sample_transforms(spec: SampleSpec, domain_name: str) -> Group:
+    """The un-normalised sample's transforms of ``spec`` (prompt, camera and tactile image sizes), exactly the
+    first input transforms of ``DomainSource`` and of a ``Policy`` trained with ``spec``."""
+    return make_transforms(
+        domain=domain_name,
+        image_size=spec.image_size,
+        tactile_image_size=spec.tactile_image_size,
+        use_domain_condition=spec.use_domain_condition,
+    )
+
+
+def build_raw_sample(
+    reader: ZarrEpisodeReader,
+    episode: int,
+    step: int,
+    spec: SampleSpec,
+    *,
+    domain_name: str = "",
+    dataset: str | None = None,
+    load_images: bool = True,
+) -> RawSample:
+    """The FTP-1 sample at (``episode``, ``step``) of ``reader`` (shapes in the module docstring):
+    ``read_example`` and then ``sample_transforms`` (FTP-1's resizes and prompt format)."""
+    example = read_example(reader, episode, step, spec, dataset=dataset, load_images=load_images)
+    try:
+        example = apply(sample_transforms(spec, domain_name).inputs, example)
+    except DataError as err:
+        loc = where(path=reader.path, episode=episode, step=step, dataset=dataset)
+        raise DataError(f"{err}: {loc}") from err
+    names = group_names(example)
     return RawSample(
-        state=state,
-        actions=actions,
-        action_mask=mask,
-        action_real_horizon=real,
-        images=images,
-        tactile=tactile,
-        tactile_function_area=areas,
-        tactile_sensor=sensors_,
-        tactile_type=types,
-        prompt=prompt,
+        state=example["state"],
+        actions=example["actions"],
+        action_mask=example["action_mask"],
+        action_real_horizon=example["action_real_horizon"],
+        images={k.split("/", 1)[1]: v for k, v in example.items() if k.startswith("images/")},
+        tactile={n: example[f"tactile/{n}"] for n in names},
+        tactile_function_area={n: example[f"tactile_area/{n}"] for n in names},
+        tactile_sensor={n: example[f"tactile_sensor/{n}"] for n in names},
+        tactile_type={n: example[f"tactile_type/{n}"] for n in names},
+        prompt=example["prompt"],
     )

@@ -3,7 +3,9 @@
 ``DomainSource(domain, spec, stats)`` indexes the frames of a domain folder the way FTP-1 does: ``*.zarr``
 children in ``os.listdir`` order, the first ``int(n_episodes * use_trajectory_ratio)`` episodes of each file,
 every frame of each (minus frames where both ``lefthand_used`` and ``righthand_used`` are false, when both
-keys exist). ``source[i]`` builds the sample of frame ``i`` (see ``to_model_sample`` for its keys).
+keys exist). ``source[i]`` reads frame ``i`` (``data.sample.read_example``), applies the domain's input
+transforms (``source.transforms``, ``data.transforms.make_transforms``: the same the policy applies) and returns
+the model sample (see ``to_model_sample`` for its keys).
 """
 
 from __future__ import annotations
@@ -18,12 +20,12 @@ from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
 from ftp1_jax.data.normalize import NormStats
-from ftp1_jax.data.normalize import image_affine
-from ftp1_jax.data.normalize import normalize
-from ftp1_jax.data.normalize import tactile_stats_key
 from ftp1_jax.data.sample import RawSample
 from ftp1_jax.data.sample import SampleSpec
 from ftp1_jax.data.sample import build_raw_sample
+from ftp1_jax.data.sample import read_example
+from ftp1_jax.data.transforms import apply
+from ftp1_jax.data.transforms import make_transforms
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
 
@@ -38,11 +40,12 @@ def list_zarr_files(folder: str | os.PathLike) -> list[pathlib.Path]:
     return files
 
 
-def to_model_sample(raw: RawSample, normed: dict, *, domain: str, domain_id: int, norm_domain: str) -> dict:
-    """Flat dict handed to the model (one sample; a batch stacks these along a new axis 0):
+def to_model_sample(example: dict, *, domain: str, domain_id: int, norm_domain: str) -> dict:
+    """A transformed example (``data.transforms``) -> the flat dict handed to the model (one sample; a batch
+    stacks these along a new axis 0):
 
     - ``state`` (T_s, 120) float32 normalised; ``state_mask`` (T_s,) bool
-    - ``actions`` (H, 120) float32 normalised; ``action_mask`` (H, 120) float32 (1 = supervised)
+    - ``actions`` (H, 120) float32 normalised; ``action_mask`` (H, 120) float32 (1 = supervised) (training)
     - ``images/<cam>_<i>`` (h, w, 3) uint8; ``image_masks/<cam>_<i>`` bool
     - ``tactile/<key>`` (T_t, N, *D) float32 normalised; ``tactile_area/<key>`` (N,) int32 (0..47);
       ``tactile_present/<key>`` bool; ``tactile_sensor/<key>``, ``tactile_type/<key>`` str
@@ -51,27 +54,21 @@ def to_model_sample(raw: RawSample, normed: dict, *, domain: str, domain_id: int
     With ``tactile_images_on_device``, image-type tactile entries stay uint8 (T_t, N, 224, 224, 3) and come
     with ``tactile_affine/<key>`` (2, C) float32 [scale; offset] and ``tactile_clip/<key>`` float32: the
     model computes ``clip(x * scale + offset, -clip, clip)`` (equal to host normalisation up to float32
-    rounding, ~1e-6).
+    rounding, ~1e-6). The policy builds its model inputs from the same dict.
     """
-    out: dict = {
-        "state": np.asarray(normed["state"], dtype=np.float32),
-        "state_mask": np.ones(raw.state.shape[0], dtype=bool),
-        "actions": np.asarray(normed["actions"], dtype=np.float32),
-        "action_mask": raw.action_mask.astype(np.float32),
-        "prompt": raw.prompt,
-        "domain": domain,
-        "domain_id": np.int32(domain_id),
-        "norm_domain": norm_domain,
-    }
-    for k, img in raw.images.items():
-        out[f"images/{k}"] = img
-        out[f"image_masks/{k}"] = np.True_
-    for k, arr in normed["tactile"].items():
-        out[f"tactile/{k}"] = arr if arr.dtype == np.uint8 else np.asarray(arr, dtype=np.float32)
-        out[f"tactile_area/{k}"] = raw.tactile_function_area[k]
-        out[f"tactile_present/{k}"] = np.True_
-        out[f"tactile_sensor/{k}"] = raw.tactile_sensor[k]
-        out[f"tactile_type/{k}"] = raw.tactile_type[k]
+    out = {k: v for k, v in example.items() if k != "action_real_horizon"}
+    out["state"] = np.asarray(example["state"], np.float32)
+    out["state_mask"] = np.ones(np.shape(example["state"])[0], dtype=bool)
+    for k in ("actions", "action_mask"):
+        if k in example:
+            out[k] = np.asarray(example[k], np.float32)
+    for k, v in example.items():
+        if k.startswith("images/"):
+            out[f"image_masks/{k.split('/', 1)[1]}"] = np.True_
+        elif k.startswith("tactile/"):
+            out[k] = v if v.dtype == np.uint8 else np.asarray(v, np.float32)
+            out[f"tactile_present/{k.split('/', 1)[1]}"] = np.True_
+    out.update(domain=domain, domain_id=np.int32(domain_id), norm_domain=norm_domain)
     return out
 
 
@@ -125,9 +122,14 @@ class DomainSource:
                     )
                 counter += 1
         self.num_episodes = counter
-        # (entry, sensor, type, per-frame shape) -> (affine, clip); stats are fixed, so this stays as small
-        # as the number of distinct image tactile entries of the domain.
-        self._affine_cache: dict[tuple, tuple[np.ndarray, float]] = {}
+        self.transforms = make_transforms(
+            domain=domain.name,
+            image_size=spec.image_size,
+            tactile_image_size=spec.tactile_image_size,
+            use_domain_condition=spec.use_domain_condition,
+            stats=self.stats,
+            tactile_images_on_device=tactile_images_on_device,
+        )
         self.index = np.concatenate(rows, 0) if rows else np.zeros((0, 4), dtype=np.int64)
 
     def __len__(self) -> int:
@@ -141,6 +143,7 @@ class DomainSource:
         return int(fi), int(e), int(s)
 
     def raw(self, i: int) -> RawSample:
+        """The un-normalised FTP-1 sample of frame ``i`` (``build_raw_sample``)."""
         fi, e, s = self.locate(i)
         return build_raw_sample(
             self.readers[fi],
@@ -164,57 +167,15 @@ class DomainSource:
             ) from err
 
     def _sample(self, i: int) -> dict:
-        raw = self.raw(i)
-        sample = {
-            "state": raw.state,
-            "actions": raw.actions,
-            "tactile": raw.tactile,
-            "tactile_sensor": raw.tactile_sensor,
-            "tactile_type": raw.tactile_type,
-            "tactile_function_area": raw.tactile_function_area,
-        }
-        device_images = {}
-        if self.tactile_images_on_device and self.stats is not None:
-            device_images = {k: v for k, v in raw.tactile.items() if raw.tactile_type[k] == "image"}
-            sample["tactile"] = {k: v for k, v in raw.tactile.items() if k not in device_images}
-        normed = normalize(sample, self.stats) if self.stats is not None else sample
-        normed["tactile"] = {**normed["tactile"], **device_images}
+        fi, e, s = self.locate(i)
+        example = read_example(
+            self.readers[fi], e, s, self.spec, dataset=self.domain.name, load_images=self.load_images
+        )
         out = to_model_sample(
-            raw,
-            normed,
+            apply(self.transforms.inputs, example),
             domain=self.domain.name,
             domain_id=self.domain_id,
             norm_domain=self.domain.norm_domain,
         )
-        for k in device_images:
-            affine, clip = self._affine(k, raw)
-            out[f"tactile_affine/{k}"] = affine
-            out[f"tactile_clip/{k}"] = np.float32(clip)
         out["data_index"] = np.int64(i)
         return out
-
-    def _affine(self, name: str, raw: RawSample) -> tuple[np.ndarray, float]:
-        key = (
-            name,
-            raw.tactile_sensor[name],
-            raw.tactile_type[name],
-            raw.tactile[name].shape[1:],
-            np.shape(raw.tactile_function_area[name]),
-        )
-        hit = self._affine_cache.get(key)
-        if hit is None:
-            hit = self._affine_cache[key] = self._compute_affine(name, raw)
-        return hit[0].copy(), hit[1]
-
-    def _compute_affine(self, name: str, raw: RawSample) -> tuple[np.ndarray, float]:
-        probe = {
-            "tactile": {name: raw.tactile[name]},
-            "tactile_sensor": raw.tactile_sensor,
-            "tactile_type": raw.tactile_type,
-            "tactile_function_area": raw.tactile_function_area,
-        }
-        for s in self.stats or []:
-            key = tactile_stats_key(name, probe, s)
-            if key is not None:
-                return image_affine(s.params["tactile"][key], s.norm_type, raw.tactile[name].shape[-1])
-        raise DataError(f"no tactile norm stats for image entry {name!r} of domain {self.domain.name}")

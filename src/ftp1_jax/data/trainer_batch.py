@@ -26,8 +26,10 @@ import numpy as np
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.pipeline import DomainBatchIterator
+from ftp1_jax.data.pipeline import collate
 from ftp1_jax.embodiment.schema import TactileSensor
 
+# Passed through as they are, where the device batches have them (the policy's one example has no actions).
 _PASS = (
     "state",
     "state_mask",
@@ -36,6 +38,8 @@ _PASS = (
     "domain_id",
     "data_index",
     "prompt",
+    "tokenized_prompt",
+    "tokenized_prompt_mask",
     "domain",
     "norm_domain",
 )
@@ -107,7 +111,8 @@ def stack_device_batches(
     for b in batches:
         rows = len(b["domain_id"])
         for k in _PASS:
-            out.setdefault(k, []).append(b[k])
+            if k in b:
+                out.setdefault(k, []).append(b[k])
         for cam, (shape, dtype) in cams.items():
             present = cam in b
             out.setdefault(cam, []).append(b[cam] if present else np.zeros((rows, *shape), dtype=dtype))
@@ -140,6 +145,19 @@ def stack_device_batches(
                 out.setdefault(f"tactile_affine/{key}", []).append(aff)
                 out.setdefault(f"tactile_clip/{key}", []).append(clip)
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
+
+
+def example_batch(
+    sample: dict, image_keys: Sequence[str], camera_size: Sequence[int]
+) -> dict[str, np.ndarray]:
+    """One model sample (``data.source.to_model_sample``) -> this form with R = 1, as a one-domain device batch
+    of one row: the policy's model inputs. Model cameras (``image_keys``) the sample lacks are black, masked out."""
+    batch = stack_device_batches([collate([sample])], *build_schema([sample]))
+    for key in image_keys:
+        if f"images/{key}" not in batch:
+            batch[f"images/{key}"] = np.zeros((1, *camera_size, 3), np.uint8)
+            batch[f"image_masks/{key}"] = np.zeros((1,), bool)
+    return batch
 
 
 class StackedBatchIterator:

@@ -31,13 +31,25 @@ def observation_from_batch(
     batch: Mapping[str, Any], cfg: ModelConfig
 ) -> tuple[Observation, jax.Array, jax.Array]:
     """(Observation, actions (R, H, A), action_mask (R, H, A)) from a trainer batch; usable under jit."""
+    for key in ("actions", "action_mask"):
+        if key not in batch:
+            raise KeyError(f"batch lacks {key!r}; keys: {sorted(batch)}")
+    obs = batch_observation(batch, cfg)
+    return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
+
+
+def batch_observation(batch: Mapping[str, Any], cfg: ModelConfig) -> Observation:
+    """The model's ``Observation`` of a trainer batch (R rows; the policy's batch has R = B): cameras, state
+    (R, T, 120), prompt ids (R, L), and per tokenizer key K the tactile values (R, T = 1, N_K, *D) (uint8 image
+    values with ``tactile_affine/<K>`` are normalised here, on the device), areas and presence. Usable under jit;
+    the training step and ``Policy`` both build their model inputs with it."""
     missing = [f"images/{k}" for k in cfg.image_keys if f"images/{k}" not in batch]
     if missing:
         have = sorted(k for k in batch if k.startswith("images/"))
         raise KeyError(
             f"batch lacks camera(s) {missing} that the model expects ({cfg.image_keys}); it has {have}"
         )
-    for key in ("state", "actions", "action_mask", "tokenized_prompt", "tokenized_prompt_mask"):
+    for key in ("state", "tokenized_prompt", "tokenized_prompt_mask"):
         if key not in batch:
             raise KeyError(
                 f"batch lacks {key!r}; keys: {sorted(batch)} (run tokenize_batch on the host first)"
@@ -63,7 +75,7 @@ def observation_from_batch(
             areas,
             batch[f"tactile_present/{k}"].astype(bool),
         )
-    obs = Observation(
+    return Observation(
         images={k: batch[f"images/{k}"] for k in cfg.image_keys},
         image_masks={k: batch[f"image_masks/{k}"].astype(bool) for k in cfg.image_keys},
         state=batch["state"].astype(jnp.float32),
@@ -71,7 +83,6 @@ def observation_from_batch(
         tokenized_prompt_mask=batch["tokenized_prompt_mask"].astype(bool),
         tactile=groups,
     )
-    return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
 
 
 def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:

@@ -20,11 +20,16 @@ import pathlib
 from collections.abc import Mapping
 from typing import Any
 
+import jax.numpy as jnp
+from flax import nnx
+
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.embodiment.schema import parse_tactile_input_config
 from ftp1_jax.models.config import ModelConfig
+from ftp1_jax.models.loading import model_from_params
+from ftp1_jax.models.lora import merge_lora_params
 from ftp1_jax.shared import params_io
 
 TOKENIZER_FILES = ("tokenizer.model", "paligemma_tokenizer.model")
@@ -85,6 +90,18 @@ class CheckpointAssets:
             flat.update(params_io.flatten(_read_params(self.root / "ema")))
             params = params_io.unflatten(flat)
         return params
+
+    def load_model(self, cfg: ModelConfig, dtype: str | None = None) -> nnx.Module:
+        """``cfg``'s model filled with ``load_params``: a LoRA step's adapters merged into the base weights (the
+        served ``model.cfg`` has none); ``dtype`` (e.g. ``"bfloat16"``) sets the compute dtype and casts the
+        parameters."""
+        if dtype is not None:
+            cfg = cfg.replace(dtype=str(jnp.dtype(dtype)))
+        params = self.load_params()
+        if cfg.lora.active:  # a LoRA training step: serve the merged weights (exports are merged already)
+            params = merge_lora_params(params, cfg.lora)
+            cfg = cfg.without_lora()
+        return model_from_params(cfg, params, dtype=None if dtype is None else jnp.dtype(dtype))
 
 
 def _read_params(path: pathlib.Path) -> dict:

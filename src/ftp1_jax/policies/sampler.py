@@ -1,0 +1,79 @@
+"""The policy's compiled sampler: the trainer's batch form -> a normalised unified action chunk.
+
+One ``jax.jit`` of ``batch_observation`` (``models/batch.py``, the training step's own model inputs) followed by
+``VLA.sample_actions`` (prefix + tactile KV cache filled once, the action expert per Euler step). The model state is
+an argument, not closed over, so the executable embeds no weights; each new input signature (tree structure,
+shapes, dtypes) is lowered and compiled ahead of time once and cached.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from ftp1_jax.models import batch as model_batch
+
+logger = logging.getLogger(__name__)
+
+
+def signature(tree: Any) -> tuple:
+    """The compile key of an input tree: its structure and every leaf's shape and dtype."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return (str(treedef), tuple((tuple(np.shape(x)), np.asarray(x).dtype.str) for x in leaves))
+
+
+class Sampler:
+    """``sampler(batch, noise)``: batch (the trainer's numeric form, B rows) and noise (B, H, A) -> (B, H, A)
+    normalised unified actions (numpy), with the compile time of this call in ms (0 when cached)."""
+
+    def __init__(self, model: nnx.Module, *, num_steps: int, unroll: int | bool, precompute: bool, seed: int):
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, found {num_steps}")
+        self.cfg = model.cfg
+        self.num_steps, self.unroll, self.precompute = int(num_steps), unroll, bool(precompute)
+        self._graphdef, self._state = nnx.split(model)
+        self._rng = jax.random.key(seed)
+        self._compiled: dict[tuple, Any] = {}
+        self.trace_count = 0  # how often the sample function was traced (one per new input signature)
+        shape = (1, self.cfg.action_horizon, self.cfg.action_dim)
+        self._noise_fn = jax.jit(lambda key: jax.random.normal(key, shape, jnp.float32))
+        self._sample_fn = jax.jit(self._sample)
+
+    def draw_noise(self) -> np.ndarray:
+        """(1, H, A) float32 initial noise from the sampler's key, split once per call."""
+        self._rng, key = jax.random.split(self._rng)
+        return np.asarray(self._noise_fn(key))
+
+    def _sample(self, state: nnx.State, batch: dict[str, jax.Array], noise: jax.Array) -> jax.Array:
+        self.trace_count += 1
+        model = nnx.merge(self._graphdef, state)
+        obs = model_batch.batch_observation(batch, self.cfg)
+        return model.sample_actions(
+            jax.random.key(0),
+            obs,
+            num_steps=self.num_steps,
+            noise=noise,
+            unroll=self.unroll,
+            precompute=self.precompute,
+        )
+
+    def __call__(self, batch: dict[str, np.ndarray], noise: np.ndarray) -> tuple[np.ndarray, float]:
+        sig = signature((batch, noise))
+        fn, compile_ms = self._compiled.get(sig), 0.0
+        if fn is None:
+            t0 = time.perf_counter()
+            fn = self._compiled[sig] = self._sample_fn.lower(self._state, batch, noise).compile()
+            compile_ms = (time.perf_counter() - t0) * 1e3
+            logger.info("compiled the sample function for a new input signature in %.0f ms", compile_ms)
+        return np.asarray(fn(self._state, batch, noise)), compile_ms
+
+    @property
+    def num_compiled(self) -> int:
+        """Number of input signatures compiled so far."""
+        return len(self._compiled)
