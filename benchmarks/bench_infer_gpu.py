@@ -86,7 +86,7 @@ def flop_count(policy, obs: dict) -> dict:
     import jax.numpy as jnp
     from flax import nnx
 
-    gd, state = policy._graphdef, policy._state
+    gd, state = policy.sampler.graphdef, policy.sampler.state
     observation, _ = policy.transform(obs)
     h, d = policy.cfg.action_horizon, policy.cfg.action_dim
 
@@ -212,7 +212,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     res["sampler"] = sampler_report(
-        policy._graphdef, policy._state, lambda b: (tile_batch(observation, b), tile_batch(noise, b)), a
+        policy.sampler.graphdef,
+        policy.sampler.state,
+        lambda b: (tile_batch(observation, b), tile_batch(noise, b)),
+        a,
     )
     print(json.dumps(res))
     return 0

@@ -4,6 +4,8 @@ observation of a recorded frame gives the model exactly the inputs the training 
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -23,6 +25,7 @@ from ftp1_jax.models.batch import numeric_only
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
 from ftp1_jax.policies import transforms as robot_transforms
+from ftp1_jax.policies.checkpoint import resolve_checkpoint
 from ftp1_jax.policies.policy import create_trained_policy
 from ftp1_jax.training.checkpoints import export_params
 from ftp1_jax.training.data_iface import BatchLayout
@@ -68,7 +71,7 @@ def setup(tmp_path_factory):
         "norm_stats": {DOMAIN: [s.to_json() for s in source.stats]},
     }
     export_params(root / "run" / "export", params, assets, step=1)
-    return data, cfg, source, create_trained_policy(root / "run", domain=DOMAIN)
+    return data, cfg, source, create_trained_policy(root / "run", domain=DOMAIN), root / "run"
 
 
 def served_observation(source, index: int) -> dict:
@@ -91,7 +94,9 @@ def served_observation(source, index: int) -> dict:
 
 
 def test_the_policy_holds_the_training_pipelines_transforms(setup):
-    _, _, source, policy = setup
+    data, cfg, source, policy, run = setup
+    settings = {"image_size": (32, 32), "use_domain_condition": True, "tactile_image_size": (16, 16)}
+    assert resolve_checkpoint(run).data == {**settings, "tactile_images_on_device": True}
     robot_in, *shared_in = policy.transforms.inputs
     *shared_out, robot_out = policy.transforms.outputs
     assert isinstance(robot_in, robot_transforms.RobotInputs)
@@ -102,10 +107,14 @@ def test_the_policy_holds_the_training_pipelines_transforms(setup):
     assert fmt == T.FormatPrompt(DOMAIN, True) and resize.size == (32, 32)
     assert prepare == T.PrepareTactile((16, 16)) and normalize.images_on_device
     assert policy.camera_size == (32, 32)
+    # every setting is read from the training config: host normalisation too, where training used it
+    host = dataclasses.replace(data, tactile_images_on_device=False)
+    group = robot_transforms.training_transforms(cfg, source.stats, domain=DOMAIN, data=host.to_dict())
+    assert group == make_sources(host)[0].transforms and not group.inputs[-1].images_on_device
 
 
 def test_a_served_frame_gives_the_training_steps_model_inputs(setup):
-    data, cfg, source, policy = setup
+    data, cfg, source, policy, _ = setup
     layout = BatchLayout(
         num_devices=1, num_local_devices=1, local_batch_size=1, process_index=0, process_count=1, seed=3
     )

@@ -140,7 +140,8 @@ def bank_config_from_tactile_input_config(
 class TactileGroup:
     """One tactile key of a batch: tokenizer key (static), values (B, N, *shape), areas (B, N) int32
     (left hand already +24), present (B,) bool. A pytree whose only leaves are the three arrays, so a
-    ``{name: TactileGroup}`` dict can be passed straight through ``jax.jit``."""
+    ``{name: TactileGroup}`` dict can be passed straight through ``jax.jit``. The batch's values, not a
+    description of a group (that is ``embodiment.schema.TactileGroupSpec``)."""
 
     key: str
     values: jax.Array

@@ -50,7 +50,8 @@ class CheckpointAssets:
       config: the model config saved with the checkpoint.
       norm_stats: {domain: [per-domain NormStats, shared NormStats]}.
       tactile_groups: {domain: {group name: TactileGroupSpec}} from the tactile input config (may be empty).
-      data: data settings used by the transforms: ``image_size`` (h, w), ``use_domain_condition``.
+      data: data settings the transforms are built from (``_data_settings``): ``image_size`` (h, w),
+        ``use_domain_condition``, and ``tactile_image_size``, ``tactile_images_on_device`` when saved.
       tokenizer_path: a sentencepiece model found in the assets, or None.
     """
 
@@ -187,9 +188,17 @@ def _tokenizer_in(assets: pathlib.Path) -> pathlib.Path | None:
 
 
 def _data_settings(data: Mapping[str, Any], cfg: ModelConfig) -> dict[str, Any]:
+    """The training config's settings the transforms are built from (``policies.transforms.training_transforms``):
+    ``image_size`` (h, w) (default: the model's), ``use_domain_condition``, and ``tactile_image_size`` /
+    ``tactile_images_on_device`` where the config has them."""
     size = data.get("image_size") or (cfg.image_size, cfg.image_size)
     size = (int(size), int(size)) if isinstance(size, int) else (int(size[0]), int(size[1]))
-    return {"image_size": size, "use_domain_condition": bool(data.get("use_domain_condition", False))}
+    out = {"image_size": size, "use_domain_condition": bool(data.get("use_domain_condition", False))}
+    if data.get("tactile_image_size") is not None:
+        out["tactile_image_size"] = tuple(int(v) for v in data["tactile_image_size"])
+    if "tactile_images_on_device" in data:
+        out["tactile_images_on_device"] = bool(data["tactile_images_on_device"])
+    return out
 
 
 def _latest_step(ckpt_dir: pathlib.Path) -> pathlib.Path | None:

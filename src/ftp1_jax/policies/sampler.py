@@ -30,14 +30,15 @@ def signature(tree: Any) -> tuple:
 
 class Sampler:
     """``sampler(batch, noise)``: batch (the trainer's numeric form, B rows) and noise (B, H, A) -> (B, H, A)
-    normalised unified actions (numpy), with the compile time of this call in ms (0 when cached)."""
+    normalised unified actions (numpy), with the compile time of this call in ms (0 when cached). ``graphdef`` /
+    ``state`` are the split model (the state is an argument of the compiled function)."""
 
     def __init__(self, model: nnx.Module, *, num_steps: int, unroll: int | bool, precompute: bool, seed: int):
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, found {num_steps}")
         self.cfg = model.cfg
         self.num_steps, self.unroll, self.precompute = int(num_steps), unroll, bool(precompute)
-        self._graphdef, self._state = nnx.split(model)
+        self.graphdef, self.state = nnx.split(model)
         self._rng = jax.random.key(seed)
         self._compiled: dict[tuple, Any] = {}
         self.trace_count = 0  # how often the sample function was traced (one per new input signature)
@@ -52,7 +53,7 @@ class Sampler:
 
     def _sample(self, state: nnx.State, batch: dict[str, jax.Array], noise: jax.Array) -> jax.Array:
         self.trace_count += 1
-        model = nnx.merge(self._graphdef, state)
+        model = nnx.merge(self.graphdef, state)
         obs = model_batch.batch_observation(batch, self.cfg)
         return model.sample_actions(
             jax.random.key(0),
@@ -68,10 +69,10 @@ class Sampler:
         fn, compile_ms = self._compiled.get(sig), 0.0
         if fn is None:
             t0 = time.perf_counter()
-            fn = self._compiled[sig] = self._sample_fn.lower(self._state, batch, noise).compile()
+            fn = self._compiled[sig] = self._sample_fn.lower(self.state, batch, noise).compile()
             compile_ms = (time.perf_counter() - t0) * 1e3
             logger.info("compiled the sample function for a new input signature in %.0f ms", compile_ms)
-        return np.asarray(fn(self._state, batch, noise)), compile_ms
+        return np.asarray(fn(self.state, batch, noise)), compile_ms
 
     @property
     def num_compiled(self) -> int:
