@@ -17,7 +17,7 @@ from ftp1_jax.conversion.safetensors_io import load_safetensors
 from ftp1_jax.conversion.tree_map import ConversionError
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
-from ftp1_jax.models.tactile import StateEncoder
+from ftp1_jax.models.tactile_encoders import StateEncoder
 
 HEADS = dict(encoder_heads=2, trunk_heads=2)  # tiny_overrides.json t3.encoder_heads / trunk_heads
 
@@ -215,15 +215,15 @@ def _assert_same_tree(a, b):
 
 def test_full_size_release_key_sets_are_exactly_covered(shared_reference):
     """Rules + the abstract full-size bank reproduce every tactile key/shape FTP-1's release writes."""
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.tactile import TactileBankConfig
     from ftp1_jax.models.tactile import TactileEncoderBank
-    from ftp1_jax.models.tactile import TactileSpec
 
     listing = json.loads((shared_reference / "FTP1_FULL_SIZE_KEYS_bf16.json").read_text())
     specs = []
     for key in listing["hpt_tokenizer"]:
         sensor, typ, *shape = key.split("_")
-        specs.append(TactileSpec(sensor, typ, tuple(int(s) for s in shape)))
+        specs.append(TactileSensor(sensor, typ, tuple(int(s) for s in shape)))
     config = TactileBankConfig(token_dim=512, specs=tuple(specs))
     target = flatten_dict(abstract_params(lambda: TactileEncoderBank(config, rngs=nnx.Rngs(0))))
     by_str = {tree_map.path_str(p): v for p, v in target.items()}

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.models import tactile as T
+from ftp1_jax.models import tactile_encoders as E
 from ftp1_jax.models.vit import T3SensorEncoder
 
 D_T = 8
@@ -22,7 +24,7 @@ IMG, TAX, FT, BIN = "Gel_image_32_32_3", "Tax_matrix_4_4_3", "FT_state_6", "Bin_
 def bank() -> T.TactileEncoderBank:
     config = T.TactileBankConfig(
         token_dim=D_T,
-        specs=T.specs_from_list(
+        specs=unique_sensors(
             [
                 ("Gel", "image", (32, 32, 3)),
                 ("Tax", "matrix", (4, 4, 3)),
@@ -79,15 +81,15 @@ def test_fourier_scaling_factors_bitwise_ftp1(shared_reference):
     ref = np.load(shared_reference / "ftp1_fixtures" / "tiny_a" / "outputs.npz")[
         "constants/fourier_scaling_factor_f32"
     ]
-    ours = T.fourier_scaling_factors(8, 1e-3, 1.0)
+    ours = E.fourier_scaling_factors(8, 1e-3, 1.0)
     assert ours.dtype == np.float32
     np.testing.assert_array_equal(ours, ref)
 
 
 def test_fourier_feature_channel_order():
     x = np.array([[0.1, -0.3], [0.7, 0.0]], np.float32)
-    s = T.fourier_scaling_factors(8)
-    got = np.asarray(T.fourier_embed(jnp.asarray(x)))
+    s = E.fourier_scaling_factors(8)
+    got = np.asarray(E.fourier_embed(jnp.asarray(x)))
     assert got.shape == (2, 2 + 16)
     np.testing.assert_array_equal(got[:, :2], x)
     for d in range(2):
@@ -105,7 +107,7 @@ def test_fourier_feature_channel_order():
     ],
 )
 def test_array_encoder_pooling_rule(shape, pools, out_hw):
-    enc = nnx.eval_shape(lambda: T.ArrayEncoder(shape, D_T, rngs=nnx.Rngs(0)))
+    enc = nnx.eval_shape(lambda: E.ArrayEncoder(shape, D_T, rngs=nnx.Rngs(0)))
     assert enc.pools == pools and enc.out_hw == out_hw
     c = 1 if len(shape) == 2 else shape[2]
     assert enc.convs[0].kernel.shape == (3, 3, 9 * c, 2 * D_T)
@@ -245,7 +247,7 @@ def test_config_from_tactile_input_config_and_groups(shared_reference):
         "WristFT6_state_6",
     ]
     entry = config.resolve("TinyGripper_Train", "right_tactile_taxel")
-    assert entry.function_areas == (2, 3) and entry.history == 1
+    assert entry.areas == (2, 3) and entry.frames == 1
     with pytest.raises(KeyError, match="has no tactile key 'left_tactile_palm'"):
         config.resolve("TinyGripper_Train", "left_tactile_palm")
     groups = T.groups_from_batch(
