@@ -104,10 +104,16 @@ def test_checkpoint_mode_calls_create_trained_policy_with_the_saved_config(tmp_p
     calls = []
     fake = types.ModuleType("ftp1_jax.policies.policy")
     fake.load_checkpoint_config = lambda d: {"config_from": d}
-    fake.create_trained_policy = lambda config, d, *, domain: calls.append((config, d, domain)) or "policy"
+    fake.create_trained_policy = lambda config, d, *, domain, robot: (
+        calls.append((config, d, domain, robot)) or "policy"
+    )
     monkeypatch.setitem(sys.modules, "ftp1_jax.policies.policy", fake)
     assert script.load_trained_policy(tmp_path, "univtac") == "policy"
-    assert calls == [({"config_from": tmp_path}, tmp_path, "univtac")]
+    assert script.load_trained_policy(tmp_path, "Sim_lift_can", "sim") == "policy"
+    assert calls == [
+        ({"config_from": tmp_path}, tmp_path, "univtac", None),
+        ({"config_from": tmp_path}, tmp_path, "Sim_lift_can", "sim"),
+    ]
     del fake.load_checkpoint_config
     with pytest.raises(SystemExit, match="lacks load_checkpoint_config"):
         script.load_trained_policy(tmp_path, "univtac")
