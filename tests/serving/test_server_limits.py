@@ -133,6 +133,10 @@ def test_oversized_frame_closes_only_its_connection_with_1009(obs_factory, expec
                 assert info.value.rcvd.code == 1009
             obs = obs_factory(1)
             np.testing.assert_array_equal(bystander.infer(obs)["actions"], expected(obs)["actions"])
+        # the server thread logs the close after the client has seen it: give a loaded machine time
+        deadline = time.monotonic() + 10.0
+        while "exceeded max_request_bytes=1048576" not in caplog.text and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert "exceeded max_request_bytes=1048576" in caplog.text
         with client_for(running) as fresh:  # and new connections are still served
             assert fresh.infer(obs_factory(2))["actions"].shape == expected(obs_factory(2))["actions"].shape
