@@ -13,15 +13,14 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
-def run_benchmark(script: str, *args: str) -> tuple[dict, str]:
-    """Run benchmarks/<script> on one CPU device; returns (its last line as JSON, its whole stdout)."""
+def run_benchmark(xla_flags: str, script: str, *args: str) -> tuple[dict, str]:
+    """Run benchmarks/<script> on one CPU device with ``xla_flags`` (the test session's, less its 8 simulated
+    devices; the compilation cache comes with the environment); returns (its last line as JSON, its whole stdout)."""
     env = dict(os.environ)
     env.update(
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS="",  # one device (the test session simulates 8)
+        XLA_FLAGS=xla_flags,
         PYTHONPATH=os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]),
-        JAX_COMPILATION_CACHE_DIR=os.environ.get("FTP1_JAX_CACHE_DIR", str(REPO / ".jax_cache")),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
     )
     done = subprocess.run(
         [sys.executable, f"benchmarks/{script}", "--tiny", *args],
@@ -50,11 +49,20 @@ def _check_sampler_result(res: dict, batch: int, steps: int = 10) -> None:
 
 
 @pytest.mark.slow
-def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_path):
+def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_path, single_device_xla_flags):
     out, text = run_benchmark(
-        "bench_sample_gpu.py", "--batch", "2", "--iters", "3", "--warmup", "1", "--trace", str(tmp_path)
+        single_device_xla_flags,
+        "bench_sample_gpu.py",
+        "--batch",
+        "2",
+        "--iters",
+        "3",
+        "--warmup",
+        "1",
+        "--trace",
+        str(tmp_path),
     )
-    assert out["preset"] == "ftp1_debug" and out["xla_flags"] == ""
+    assert out["preset"] == "ftp1_debug" and out["xla_flags"] == single_device_xla_flags
     (res,) = out["results"]
     _check_sampler_result(res, batch=2)
     assert res["precompute"] is True and res["unroll"] == 1
@@ -67,9 +75,19 @@ def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_p
 
 
 @pytest.mark.slow
-def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler():
+def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(single_device_xla_flags):
     out, _ = run_benchmark(
-        "bench_infer_gpu.py", "--calls", "20", "--iters", "3", "--warmup", "1", "--no-flops", "--unroll", "2"
+        single_device_xla_flags,
+        "bench_infer_gpu.py",
+        "--calls",
+        "20",
+        "--iters",
+        "3",
+        "--warmup",
+        "1",
+        "--no-flops",
+        "--unroll",
+        "2",
     )
     assert out["finite"] is True and out["num_compiled"] == 1 and out["calls"] == 20
     assert out["unroll"] == 2 and out["precompute"] is True
@@ -81,8 +99,9 @@ def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler():
 
 
 @pytest.mark.slow
-def test_bench_train_gpu_tiny_takes_a_remat_policy():
+def test_bench_train_gpu_tiny_takes_a_remat_policy(single_device_xla_flags):
     out, _ = run_benchmark(
+        single_device_xla_flags,
         "bench_train_gpu.py",
         "--batch",
         "2",
@@ -105,8 +124,10 @@ def test_bench_train_gpu_tiny_takes_a_remat_policy():
 
 
 @pytest.mark.slow
-def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path):
-    out, text = run_benchmark("bench_train_e2e.py", "--data-dir", str(tmp_path / "data"))
+def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path, single_device_xla_flags):
+    out, text = run_benchmark(
+        single_device_xla_flags, "bench_train_e2e.py", "--data-dir", str(tmp_path / "data")
+    )
     assert out["config"] == "ftp1_toy (tiny)" and out["global_batch"] == 2 and out["horizon"] == 32
     assert out["e2e"]["steps"] == 4 and out["step_only"]["steps"] == 4
     for phase in ("e2e", "step_only"):
