@@ -79,3 +79,10 @@ def require_reference(*parts: str) -> pathlib.Path:
 def shared_reference() -> pathlib.Path:
     """The ../shared/reference folder (read-only ground truth)."""
     return require_reference()
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """Worker processes for ``-n auto`` (pyproject.toml's addopts): one per CPU core this process may use, at most
+    4 (each worker holds its own 8 simulated devices, compiled programs and session fixtures)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, 4))
