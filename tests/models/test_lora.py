@@ -14,6 +14,7 @@ from ftp1_jax.models.batch import observation_from_batch
 from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import create_model
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.loading import random_params
 from ftp1_jax.shared import params_io
@@ -54,8 +55,9 @@ def batch():
 
 @pytest.fixture(scope="module")
 def fresh_factors():
-    """The adapters of a freshly initialised LoRA model (the modules' own initialisers), flat."""
-    model = LORA.create(nnx.Rngs(3))
+    """The adapters of a freshly initialised LoRA model (the modules' own initialisers, in one jitted init rather
+    than op by op: eager NNX init compiles every small op on its own), flat."""
+    model = create_model(LORA, seed=3)
     flat = params_io.flatten(nnx.to_pure_dict(nnx.state(model, lora.LoRAParam)))
     return {p: np.asarray(v) for p, v in flat.items()}
 
