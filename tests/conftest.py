@@ -86,3 +86,10 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     4 (each worker holds its own 8 simulated devices, compiled programs and session fixtures)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     return max(1, min(cores, 4))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Files with a ``slow`` test run first (otherwise collection order, each file's tests kept together and in
+    order): parallel workers then start the longest files early rather than finishing on one alone."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)

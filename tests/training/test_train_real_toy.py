@@ -7,6 +7,10 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
+pytestmark = pytest.mark.slow  # a subprocess that generates the toy data and trains 24 steps on 8 devices
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
