@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 from sampler_reference import sampler_variants
 
 from ftp1_jax.models import attention
@@ -186,6 +187,46 @@ def test_loss_conventions(model_and_cfg):
     expected = float(jnp.sum(sq[..., :3]) / (2 * cfg.action_horizon * 3))
     assert float(masked_mse(sq, mask)) == pytest.approx(expected)
     assert float(masked_mse(sq, jnp.zeros_like(mask))) == 0.0
+
+
+def test_flow_samples_share_one_prefix_pass(model_and_cfg):
+    """K (noise, t) draws per example through one prefix pass give the joint pass's errors and gradients."""
+    model, cfg = model_and_cfg
+    obs, b, k = _obs(cfg), 2, 3
+    shape = (cfg.action_horizon, cfg.action_dim)
+    actions = jax.random.normal(jax.random.key(1), (b, *shape))
+    noise = jax.random.normal(jax.random.key(2), (k * b, *shape))
+    time = jax.random.uniform(jax.random.key(3), (k * b,), minval=0.05, maxval=0.95)
+    tiled = jax.tree.map(lambda x: jnp.concatenate([x] * k), obs)
+
+    def shared(m):
+        return jnp.mean(m.shared_prefix_flow_loss(obs, actions, noise, time))
+
+    def joint(m):
+        return jnp.mean(m.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time))
+
+    errors = jax.jit(lambda: model.shared_prefix_flow_loss(obs, actions, noise, time))()
+    joint_errors = jax.jit(lambda: model.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time))()
+    assert errors.shape == (k, b, *shape)
+    np.testing.assert_allclose(errors.reshape(k * b, *shape), joint_errors, rtol=1e-4, atol=1e-5)
+    (loss_s, grad_s), (loss_j, grad_j) = (nnx.jit(nnx.value_and_grad(f))(model) for f in (shared, joint))
+    assert float(loss_s) == pytest.approx(float(loss_j), rel=1e-5)
+    flat_s, flat_j = jax.tree.leaves(nnx.state(grad_s)), jax.tree.leaves(nnx.state(grad_j))
+    assert len(flat_s) == len(flat_j) > 0
+    for gs, gj in zip(flat_s, flat_j):
+        np.testing.assert_allclose(gs, gj, rtol=1e-3, atol=1e-6)
+    assert max(float(jnp.abs(g).max()) for g in flat_s) > 1e-4  # gradients reach the parameters
+
+
+def test_train_flow_samples_is_validated():
+    cfg = get_model_config("pi05_debug")
+    with pytest.raises(ValueError, match="train_flow_samples"):
+        dataclasses.replace(cfg, train_flow_samples=0)
+    model = random_model(dataclasses.replace(cfg, train_flow_samples=2), seed=1)
+    obs = _obs(cfg)
+    actions = jax.random.normal(jax.random.key(5), (2, cfg.action_horizon, cfg.action_dim))
+    loss = nnx.jit(lambda m: m.masked_loss(jax.random.key(0), obs, actions, jnp.ones_like(actions)))(model)
+    assert np.isfinite(float(loss)) and float(loss) > 0
 
 
 def test_flow_time_distribution():

@@ -58,6 +58,10 @@ class ModelConfig:
     state_dim: int | None = None
     dtype: str = "bfloat16"
     remat_policy: str = "nothing_saveable"
+    # Training only: (noise, t) draws per example in the flow-matching loss, sharing one prefix/tactile pass
+    # (VLA.masked_loss). 1 is openpi's and FTP-1's loss; K > 1 lowers the gradient noise of the action chunk for
+    # about K action-expert passes more (docs/training.md, "Flow samples per example").
+    train_flow_samples: int = 1
     # "einsum": openpi's exact attention (parity tests); "xla" / "cudnn": jax.nn.dot_product_attention, the latter a
     # fused kernel on GPU (bf16/fp16 only).
     attention_impl: str = "einsum"
@@ -87,6 +91,10 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown model variant {self.variant!r}; expected one of {VARIANTS}")
+        if not isinstance(self.train_flow_samples, int) or self.train_flow_samples < 1:
+            raise ValueError(
+                f"model config train_flow_samples: expected an int >= 1, found {self.train_flow_samples!r}"
+            )
         sensors = tuple(
             TactileSensor.from_dict(s, where="model config tactile_sensors") for s in self.tactile_sensors
         )

@@ -344,11 +344,53 @@ class VLA(nnx.Module):
         actions: at.Float[at.Array, "b h a"],
         action_mask: at.Shaped[at.Array, "*#mask"],
     ) -> at.Float[at.Array, ""]:
-        """FTP-1's loss: sum((v - u)² · mask) / max(sum(mask), 1) over the batch. action_mask broadcasts to actions."""
+        """FTP-1's loss: sum((v - u)² · mask) / max(sum(mask), 1) over the batch. action_mask broadcasts to actions.
+
+        With ``cfg.train_flow_samples`` = K > 1, each example gets K (noise, t) draws that share one prefix and
+        tactile pass (``fill_cache``, then ``velocity_cached`` on the K·B noisy chunks: the sampler's path, equal to
+        the joint pass): the loss is the same masked mean over all K·B chunks, at the cost of K action-expert
+        passes instead of K whole forwards.
+        """
         _, noise_rng, time_rng = jax.random.split(rng, 3)
-        noise = jax.random.normal(noise_rng, actions.shape)
-        time = sample_flow_time(time_rng, actions.shape[:-2])
-        return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
+        k = self.cfg.train_flow_samples
+        if k == 1:
+            noise = jax.random.normal(noise_rng, actions.shape)
+            time = sample_flow_time(time_rng, actions.shape[:-2])
+            return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
+        noise = jax.random.normal(noise_rng, (k, *actions.shape)).reshape(-1, *actions.shape[1:])
+        time = sample_flow_time(time_rng, (k, *actions.shape[:-2])).reshape(-1)
+        return masked_mse(self.shared_prefix_flow_loss(obs, actions, noise, time), action_mask)
+
+    @at.typecheck
+    def shared_prefix_flow_loss(
+        self,
+        obs: Observation,
+        actions: at.Float[at.Array, "b h a"],
+        noise: at.Float[at.Array, "kb h a"],
+        time: at.Float[at.Array, " kb"],
+    ) -> at.Float[at.Array, "k b h a"]:
+        """(v - u)² [K, B, AH, AD] of K = KB / B draws per example (draw-major: row j·B + i is example i), with
+        one prefix/tactile pass for all K (``fill_cache`` + ``velocity_cached``)."""
+        b = actions.shape[0]
+        if noise.shape[0] % b:
+            raise ValueError(f"shared_prefix_flow_loss: {noise.shape[0]} noisy chunks for a batch of {b}")
+        k = noise.shape[0] // b
+
+        def tile(x: jax.Array, axis: int = 0) -> jax.Array:
+            return jnp.concatenate([x] * k, axis=axis)
+
+        kv_cache, cached = self.fill_cache(obs)
+        x0 = tile(actions)
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * x0
+        v_t = self.velocity_cached(
+            jax.tree.map(tile, obs),
+            tuple(tile(c, axis=1) for c in kv_cache),
+            jax.tree.map(tile, cached),
+            x_t,
+            time,
+        )
+        return jnp.square(v_t - (noise - x0)).reshape(k, *actions.shape)
 
     @at.typecheck
     def denoise(
