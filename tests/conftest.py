@@ -81,6 +81,7 @@ def shared_reference() -> pathlib.Path:
     return require_reference()
 
 
+@pytest.hookimpl(optionalhook=True)  # known only when pytest-xdist is loaded (not under -p no:xdist)
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """Worker processes for ``-n auto`` (pyproject.toml's addopts): one per CPU core this process may use, at most
     4 (each worker holds its own 8 simulated devices, compiled programs and session fixtures)."""
