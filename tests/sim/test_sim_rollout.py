@@ -48,7 +48,7 @@ def test_expert_solves_task(expert_results, task):
 
 def test_random_policy_fails(sim):
     out = api.evaluate(
-        rollout.RandomPolicy(seed=0),
+        api.random_policy(seed=0),
         "lift_can",
         SENSORS,
         episodes=B,

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ftp1_jax.sim import api
 from ftp1_jax.sim import camera
 from ftp1_jax.sim import rollout
 from ftp1_jax.sim import scene
@@ -246,6 +247,27 @@ def test_action_row_roundtrip():
     np.testing.assert_allclose(a[3:9], [1, 0, 0, 0, 1, 0])
     assert a[rollout.GRIPPER_DIM] == 0.04 and rollout.GRIPPER_DIM == 44
     np.testing.assert_allclose(a[9:12], [0.11, 0.18, 0.3])
+
+
+def test_random_baseline_draws_uniform_wrist_offsets_and_openings():
+    """The sim's random baseline (docs/sim.md): per query 8 rows of U(+-3 cm) wrist offsets, then 8 U(0, max)
+    openings, from the generator seeded with the policy's seed; rotation and the arm joints hold the state."""
+    policy = api.make_policy("random", "lift_can", ("SimWristFT",), seed=5)
+    assert policy.needs_images is False and policy.metadata["noise"] == "uniform"
+    state = rollout.unified_state(np.array([0.1, -0.2, 0.3]), 0.05)
+    rng = np.random.default_rng(5)
+    for _ in range(2):  # the second query continues the same stream
+        chunk = policy.infer({"state": state, "prompt": "lift the can", "privileged": {"finite": True}})[
+            "actions"
+        ]
+        offsets, openings = rng.uniform(-0.03, 0.03, (8, 3)), rng.uniform(0.0, scene.MAX_OPENING, 8)
+        assert chunk.shape == (8, 120) and chunk.dtype == np.float32
+        np.testing.assert_array_equal(chunk[:, 0:3], offsets.astype(np.float32))
+        np.testing.assert_array_equal(chunk[:, rollout.GRIPPER_DIM], openings.astype(np.float32))
+        np.testing.assert_array_equal(chunk[:, 3:9], np.tile([1, 0, 0, 0, 1, 0], (8, 1)))
+        np.testing.assert_allclose(chunk[:, 9:12], np.tile([0.1, -0.2, 0.3], (8, 1)), rtol=1e-7)
+        others = np.delete(chunk, [*range(12), rollout.GRIPPER_DIM], axis=1)
+        np.testing.assert_array_equal(others, 0.0)
 
 
 def test_frame_strip(tmp_path):

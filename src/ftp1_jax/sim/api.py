@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from ftp1_jax.embodiment import unified
+from ftp1_jax.serving.builtin_policies import RandomPolicy
 from ftp1_jax.sim import env as env_mod
 from ftp1_jax.sim import rollout
 from ftp1_jax.sim import scene
@@ -187,6 +188,14 @@ def check_policy_compatible(policy, sensors: tuple[str, ...], where: str) -> Non
             )
 
 
+def random_policy(seed: int = 0) -> RandomPolicy:
+    """The sim's random baseline (docs/sim.md): 8-row chunks of uniform +-3 cm right-wrist offsets and uniform
+    gripper openings in [0, scene.MAX_OPENING], from its own generator seeded with ``seed``."""
+    return RandomPolicy(
+        noise="uniform", scale=0.03, opening_range=(0.0, scene.MAX_OPENING), action_horizon=8, seed=seed
+    )
+
+
 def make_policy(policy: str, task: str, sensor, checkpoint: str | None = None, seed: int = 0):
     """``"expert"``, ``"expert_notouch"`` (the touch ablation), ``"random"`` or a checkpoint directory -> a
     policy object."""
@@ -197,7 +206,7 @@ def make_policy(policy: str, task: str, sensor, checkpoint: str | None = None, s
     if policy == "expert_notouch":
         return rollout.ExpertPolicy(task, reactive=False)
     if policy == "random":
-        return rollout.RandomPolicy(seed)
+        return random_policy(seed)
     raise ValueError(f"unknown policy {policy!r}; expected 'expert', 'random' or a --checkpoint directory")
 
 

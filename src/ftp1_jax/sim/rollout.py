@@ -107,23 +107,6 @@ class ExpertPolicy:
         return {"actions": action_row(np.asarray(obs["state"])[ARM_JOINT_DIMS], tgt, op)[None]}
 
 
-class RandomPolicy:
-    """Uniform random wrist offsets (±3 cm) and openings, 8-row chunks."""
-
-    needs_images = False
-
-    def __init__(self, seed: int = 0, horizon: int = 8):
-        self.rng = np.random.default_rng(seed)
-        self.horizon = horizon
-
-    def infer(self, obs: dict) -> dict:
-        a = np.zeros((self.horizon, unified.ACTION_DIM))
-        a[:, 0:9] = IDENTITY_9D
-        a[:, WRIST_DIMS] = self.rng.uniform(-0.03, 0.03, (self.horizon, 3))
-        a[:, GRIPPER_DIM] = self.rng.uniform(0.0, scene.MAX_OPENING, self.horizon)
-        return {"actions": a}
-
-
 # ---------------------------------------------------------------------------------------------------------
 # the harness
 
