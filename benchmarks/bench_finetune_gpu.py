@@ -45,7 +45,7 @@ def setup_config(
     setup: str, *, tiny: bool, attention: str, remat: str, mu_dtype: str, batch: int, devices: int
 ):
     """The TrainConfig of one setup (ftp1_finetune_lora with the setup's changes) at per-device `batch`."""
-    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.config import get_model_config
     from ftp1_jax.training.config import get_config
 
@@ -54,8 +54,8 @@ def setup_config(
     cfg = get_config("ftp1_finetune_lora")
     size = 16 if tiny else 224
     sensors = (
-        TactileSensorConfig("GelSightMini", "image", (size, size, 3)),
-        TactileSensorConfig("WristFT6", "state", (6,)),
+        TactileSensor("GelSightMini", "image", (size, size, 3)),
+        TactileSensor("WristFT6", "state", (6,)),
     )
     model = (get_model_config("ftp1_debug").replace(lora=cfg.model.lora) if tiny else cfg.model).replace(
         tactile_sensors=sensors,

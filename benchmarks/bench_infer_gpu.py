@@ -47,15 +47,15 @@ from ftp1_jax.tools.xla_flags import set_xla_flags
 
 def build_config(tiny: bool):
     """ftp1_released (or ftp1_debug with --tiny) with the benchmark's sensors, in bfloat16."""
-    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.config import get_model_config
 
     pad = (224, 224, 3) if not tiny else (16, 16, 3)
     cfg = get_model_config("ftp1_debug" if tiny else "ftp1_released")
     return cfg.replace(
         tactile_sensors=(
-            TactileSensorConfig("GelSightMini", "image", pad),
-            TactileSensorConfig("ATI-Mini45", "state", (6,)),
+            TactileSensor("GelSightMini", "image", pad),
+            TactileSensor("ATI-Mini45", "state", (6,)),
         ),
         image_keys=("camera_ego_rgb_0", "right_wrist_camera_rgb_0"),
         dtype="bfloat16",

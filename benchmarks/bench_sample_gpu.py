@@ -31,20 +31,20 @@ from ftp1_jax.tools.xla_flags import set_xla_flags
 
 
 def build_config(args):
-    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.config import get_model_config
 
     if args.tiny:
         cfg = get_model_config("ftp1_debug")
         sensors = (
-            TactileSensorConfig("GelSightMini", "image", (16, 16, 3)),
-            TactileSensorConfig("WristFT6", "state", (6,)),
+            TactileSensor("GelSightMini", "image", (16, 16, 3)),
+            TactileSensor("WristFT6", "state", (6,)),
         )
     else:
         cfg = get_model_config(args.preset)
         sensors = (
-            TactileSensorConfig("GelSightMini", "image", (224, 224, 3)),
-            TactileSensorConfig("WristFT6", "state", (6,)),
+            TactileSensor("GelSightMini", "image", (224, 224, 3)),
+            TactileSensor("WristFT6", "state", (6,)),
         )
     return cfg.replace(
         tactile_sensors=sensors,

@@ -111,7 +111,7 @@ def build_config(args, dataset_config: pathlib.Path, stats_dir: pathlib.Path, ru
 
     from ftp1_jax.data.config import DataConfig
     from ftp1_jax.data.norm_stats import compute_norm_stats
-    from ftp1_jax.models.config import TactileSensorConfig
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.training import config as train_config
 
     cfg = train_config.get_config("ftp1_toy" if args.tiny else args.config)
@@ -119,8 +119,8 @@ def build_config(args, dataset_config: pathlib.Path, stats_dir: pathlib.Path, ru
     model = cfg.model.replace(
         image_keys=tuple(f"{c}_0" for c in CAMERAS),
         tactile_sensors=(
-            TactileSensorConfig("GelSightMini", "image", (224, 224, 3)),
-            TactileSensorConfig("ATI-Mini45", "state", (6,)),
+            TactileSensor("GelSightMini", "image", (224, 224, 3)),
+            TactileSensor("ATI-Mini45", "state", (6,)),
         ),
         action_horizon=horizon,
         attention_impl="xla" if args.tiny and args.attention == "cudnn" else args.attention,

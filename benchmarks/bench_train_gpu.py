@@ -27,7 +27,7 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
-from ftp1_jax.models.config import TactileSensorConfig
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.layer_stack import REMAT_POLICIES
 from ftp1_jax.tools.bench import BF16_DENSE_PEAK_TFLOPS
@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = get_config(args.config)
     size = 16 if args.tiny else 224
     sensors = (
-        TactileSensorConfig("GelSightMini", "image", (size, size, 3)),
-        TactileSensorConfig("WristFT6", "state", (6,)),
+        TactileSensor("GelSightMini", "image", (size, size, 3)),
+        TactileSensor("WristFT6", "state", (6,)),
     )
     base_model = get_model_config("ftp1_debug") if args.tiny else cfg.model
     model_cfg = base_model.replace(

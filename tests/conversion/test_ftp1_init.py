@@ -7,8 +7,8 @@ import pytest
 
 from ftp1_jax.conversion import ftp1_init
 from ftp1_jax.conversion import openpi as openpi_conv
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import ModelConfig
-from ftp1_jax.models.config import TactileSensorConfig
 
 DUMMY = dict(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16)
 
@@ -28,7 +28,7 @@ def setup(shared_reference):
         max_token_len=24,
         vocab_size=1024,
         dtype="float32",
-        tactile_sensors=(TactileSensorConfig("WristFT6", "state", (6,)),),
+        tactile_sensors=(TactileSensor("WristFT6", "state", (6,)),),
     )
     return fixture, cfg, openpi_conv.read_openpi_params(fixture / "checkpoint" / "params")
 

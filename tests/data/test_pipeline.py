@@ -209,8 +209,8 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
 
     import jax
 
+    from ftp1_jax.embodiment.schema import TactileSensor
     from ftp1_jax.models.batch import observation_from_batch
-    from ftp1_jax.models.config import TactileSensorConfig
     from ftp1_jax.models.config import get_model_config
     from ftp1_jax.training.data_iface import BatchLayout
 
@@ -222,9 +222,9 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
     dev_it = dev_config.make_train_iterator(layout)
     cfg = get_model_config("ftp1_debug").replace(
         tactile_sensors=(
-            TactileSensorConfig("GelSightMini", "image", (224, 224, 3)),
-            TactileSensorConfig("ATI-Mini45", "state", (6,)),
-            TactileSensorConfig("XelaUSkin", "matrix", (4, 4, 3)),
+            TactileSensor("GelSightMini", "image", (224, 224, 3)),
+            TactileSensor("ATI-Mini45", "state", (6,)),
+            TactileSensor("XelaUSkin", "matrix", (4, 4, 3)),
         )
     )
     key = "GelSightMini_image_224_224_3"

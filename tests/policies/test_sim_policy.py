@@ -13,7 +13,7 @@ from flax import nnx
 
 from ftp1_jax.data import normalize as norm_lib
 from ftp1_jax.data.resize import resize_linear
-from ftp1_jax.models.config import TactileSensorConfig
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
 from ftp1_jax.models.loading import model_from_params
@@ -66,8 +66,8 @@ def sim_ckpt(tmp_path_factory):
     )  # fmt: skip
     cfg = get_model_config("ftp1_debug").replace(
         tactile_sensors=(
-            TactileSensorConfig("SimGelSight", "image", (16, 16, 3)),
-            TactileSensorConfig("SimWristFT", "state", (6,)),
+            TactileSensor("SimGelSight", "image", (16, 16, 3)),
+            TactileSensor("SimWristFT", "state", (6,)),
         ),
         image_keys=("camera_main_rgb_0", "right_wrist_camera_rgb_0"),
         max_token_len=16,

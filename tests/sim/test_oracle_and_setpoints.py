@@ -24,8 +24,8 @@ from ftp1_jax.data.pipeline import load_stats_for
 from ftp1_jax.data.sample import SampleSpec
 from ftp1_jax.data.source import DomainSource
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.batch import make_tokenizer
-from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
 from ftp1_jax.policies.policy import Policy
@@ -114,7 +114,7 @@ def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_e
 def _toy_cfg():
     """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five)."""
     sensors = tuple(
-        TactileSensorConfig(n, tactile.SENSOR_TYPES[n], tuple(s))
+        TactileSensor(n, tactile.SENSOR_TYPES[n], tuple(s))
         for n, s in (
             ("SimGelSight", (224, 224, 3)),
             ("SimOptical2", (224, 224, 3)),

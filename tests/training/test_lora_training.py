@@ -11,12 +11,12 @@ import pytest
 from flax import nnx
 from jax.sharding import NamedSharding
 
+from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models import lora
 from ftp1_jax.models.batch import ByteTokenizer
 from ftp1_jax.models.batch import check_batch_fits_model
 from ftp1_jax.models.batch import numeric_only
 from ftp1_jax.models.batch import tokenize_batch
-from ftp1_jax.models.config import TactileSensorConfig
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.shared import params_io
 from ftp1_jax.training import config as _config
@@ -147,7 +147,7 @@ def test_batch_check_names_layout_and_sensor_mismatches():
     taxel = cfg.tactile_sensors[1]
     assert taxel.key == "TinyTaxel_matrix_4_4_3"
     wrong = tuple(
-        TactileSensorConfig(s.sensor, s.type, (4, 4, 2)) if s is taxel else s for s in cfg.tactile_sensors
+        TactileSensor(s.sensor, s.type, (4, 4, 2)) if s is taxel else s for s in cfg.tactile_sensors
     )
     msg = (
         r"sensor shape mismatch for TinyTaxel: the data has type 'matrix' with per-area shape \[4, 4, 3\] "
@@ -159,9 +159,7 @@ def test_batch_check_names_layout_and_sensor_mismatches():
     fewer = cfg.replace(tactile_sensors=cfg.tactile_sensors[:1])
     with pytest.raises(ValueError, match=r"the data has sensor WristFT6 \(state, per-area shape \[6\]"):
         check_batch_fits_model(good, fewer)
-    extra = cfg.replace(
-        tactile_sensors=(*cfg.tactile_sensors, TactileSensorConfig("DIGIT", "image", (16, 16, 3)))
-    )
+    extra = cfg.replace(tactile_sensors=(*cfg.tactile_sensors, TactileSensor("DIGIT", "image", (16, 16, 3))))
     with pytest.raises(
         ValueError, match=r"lists DIGIT \(image, shape \[16, 16, 3\].*no domain of the data has it"
     ):

@@ -31,11 +31,6 @@ T3_KEYS = ("width", "num_heads", "mlp_dim", "encoder_depth", "trunk_depth", "pat
 T3_OPTIONAL_KEYS = ("trunk_num_heads", "trunk_mlp_dim")
 
 
-# The model's tactile encoders are ``embodiment.schema.TactileSensor``s; ``TactileSensorConfig`` is the name older
-# imports use for that one type.
-TactileSensorConfig = TactileSensor
-
-
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Everything needed to build a model. Geometry fields take a variant name or an explicit dict."""
