@@ -4,7 +4,8 @@
     python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can] [--episodes N]
         [--eval-episodes 100] [--steps N] [--eval-every N] [--curve-episodes N]
 
-1. generate scripted-expert episodes in MuJoCo MJX for each task (FTP-1's zarr format), unless present;
+1. generate scripted-expert episodes for each task (C MuJoCo on a CPU, MJX on an accelerator; FTP-1's zarr
+   format), unless present;
 2. compute their per-domain normalisation statistics;
 3. train the toy FTP-1 (`configs/train/ftp1_toy_sim.toml`) on them, evaluating it in the simulator every
    ``--eval-every`` steps on a fixed seed set (the learning curve, written to metrics.jsonl and TensorBoard);
