@@ -50,6 +50,10 @@ class ModelConfig:
     # PaliGemma's sentencepiece model (paligemma_tokenizer.model); None: the toy byte tokenizer (toy vocabularies).
     tokenizer_path: str | None = None
     discrete_state_input: bool | None = None
+    # FTP-1's ``state_input_mode='adarms'`` (a Fourier state encoder conditioning the action expert). None: by
+    # variant (ftp1 and tactile_vla). True on a pi05 model gives it the state the way FTP-1 takes it: the sim's
+    # pi05 arm (configs/train/pi05_sim.toml), whose toy byte tokenizer has no discrete-state prompt.
+    adarms_state_input: bool | None = None
     state_dim: int | None = None
     dtype: str = "bfloat16"
     remat_policy: str = "nothing_saveable"
@@ -90,6 +94,11 @@ class ModelConfig:
             raise ValueError(
                 f"model config train_flow_samples: expected an int >= 1, found {self.train_flow_samples!r}"
             )
+        if self.adarms_state_input and self.variant == "pi0":
+            raise ValueError(
+                "model config adarms_state_input=true: the pi0 variant has no adaRMS conditioning (its state is a "
+                "suffix token); use it with pi05, ftp1 or tactile_vla"
+            )
         sensors = tuple(
             TactileSensor.from_dict(s, where="model config tactile_sensors") for s in self.tactile_sensors
         )
@@ -119,6 +128,8 @@ class ModelConfig:
     @property
     def proprio_in_adarms(self) -> bool:
         """FTP-1's ``state_input_mode='adarms'``: a Fourier state encoder conditions the action expert."""
+        if self.adarms_state_input is not None:
+            return self.adarms_state_input
         return self.variant in ("ftp1", "tactile_vla")
 
     @property

@@ -45,11 +45,17 @@ def init_tactile_parts(model: nnx.Module, rngs: nnx.Rngs) -> None:
     cfg = model.cfg
     # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
     model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
+    init_state_encoder(model, rngs)
+    if cfg.variant == "tactile_vla":
+        model.tactile_to_vlm = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
+
+
+def init_state_encoder(model: nnx.Module, rngs: nnx.Rngs) -> None:
+    """Attach ``state_encoder`` (FTP-1's Fourier state MLP feeding the adaRMS condition) to ``model``."""
+    cfg = model.cfg
     model.state_encoder = StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
-    if cfg.variant == "tactile_vla":
-        model.tactile_to_vlm = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
 
 
 def tactile_tokens(model: nnx.Module, obs) -> tuple[jax.Array, jax.Array]:

@@ -91,12 +91,14 @@ class VLA(nnx.Module):
         self._init_tactile(rngs)
 
     def _init_tactile(self, rngs: nnx.Rngs) -> None:
-        """Tactile encoders and proprioception (FTP-1 / Tactile-VLA); see ``ftp1_parts.py``."""
-        if not self.cfg.has_tactile:
-            return
+        """Tactile encoders and proprioception (FTP-1 / Tactile-VLA; the state encoder alone for a pi05 model
+        with ``adarms_state_input``); see ``ftp1_parts.py``."""
         from ftp1_jax.models import ftp1_parts
 
-        ftp1_parts.init_tactile_parts(self, rngs)
+        if self.cfg.has_tactile:
+            ftp1_parts.init_tactile_parts(self, rngs)
+        elif self.cfg.proprio_in_adarms:
+            ftp1_parts.init_state_encoder(self, rngs)
 
     # --- layout ----------------------------------------------------------------------------------------------------
     @property

@@ -30,12 +30,17 @@ def parse_sensors(sensor: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
 
 
 def make_env(
-    sensors, tactile_size: int = 32, camera_size: int = 64, calibration: dict | None = None
+    sensors,
+    tactile_size: int = 32,
+    camera_size: int = 64,
+    calibration: dict | None = None,
+    backend: str = "auto",
 ) -> env_mod.SimEnv:
-    """A SimEnv for the given sensors and image sizes (calibration overrides as in ``tactile``)."""
+    """A SimEnv for the given sensors and image sizes (calibration overrides as in ``tactile``; ``backend`` as
+    ``EnvConfig.backend``: "auto", "mujoco" or "mjx")."""
     calib = tactile.calibration_from_dict(calibration)
     return env_mod.SimEnv(
-        env_mod.EnvConfig(parse_sensors(sensors), tactile_size, camera_size, tuple(calib.items()))
+        env_mod.EnvConfig(parse_sensors(sensors), tactile_size, camera_size, tuple(calib.items()), backend)
     )
 
 
@@ -94,8 +99,11 @@ def generate(
     calibration: dict | None = None,
     sim: env_mod.SimEnv | None = None,
     tail_steps: int = TAIL_STEPS,
+    store_name: str | None = None,
 ) -> dict:
-    """Roll out the scripted expert and write ``episodes`` successful episodes to ``out_dir/<task>.zarr``.
+    """Roll out the scripted expert and write ``episodes`` successful episodes to ``out_dir/<task>.zarr``
+    (``out_dir/<store_name>`` when given: shards of one domain written by parallel processes, each with its own
+    seed range, are separate ``*.zarr`` stores of one domain folder).
 
     Seeds run from ``seed`` upwards in batches of exactly ``batch_size`` envs (one compiled shape); failed
     expert episodes are skipped when ``only_successes``. A successful episode is recorded for ``tail_steps``
@@ -116,7 +124,10 @@ def generate(
         raise ValueError(
             f"generate: the env does not compute sensor(s) {missing}; it has {list(sim.config.sensors)}"
         )
-    path = pathlib.Path(out_dir) / f"{task}.zarr"
+    store_name = store_name or f"{task}.zarr"
+    if not store_name.endswith(".zarr") or "/" in store_name:
+        raise ValueError(f"generate: store_name must be a file name ending in .zarr, found {store_name!r}")
+    path = pathlib.Path(out_dir) / store_name
     writer = ZarrEpisodeWriter(path, image_codec=image_codec)
     written, frames, tried, ok = 0, 0, 0, 0
     next_seed = seed
