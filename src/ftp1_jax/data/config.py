@@ -25,10 +25,14 @@ from typing import Any
 
 from ftp1_jax.data.sample import SampleSpec
 
+DOMAIN_FORMATS = ("zarr", "lerobot")
+
 
 @dataclasses.dataclass(frozen=True)
 class DomainConfig:
-    """One domain (an FTP-1 dataset-config entry): a folder of ``*.zarr`` files.
+    """One domain (an FTP-1 dataset-config entry): a folder of ``*.zarr`` files, or (``format = "lerobot"``) a
+    LeRobot dataset folder read through the LeRobot ``mapping`` JSON (``data/lerobot.py``; a relative mapping path
+    is looked up beside the dataset first, then from the working directory).
 
     ``sample_scale`` multiplies how often the domain is sampled (FTP-1 writes it as repeated entries; the
     pipeline expands it the same way: ``floor(scale)`` full copies plus one partial copy keeping the first
@@ -42,8 +46,17 @@ class DomainConfig:
     sample_scale: float = 1.0
     embodiment: str = ""
     enabled: bool = True
+    format: str = "zarr"  # "zarr" (FTP-1's contract) or "lerobot" (a LeRobot v2.1 / v3.0 dataset)
+    mapping: str = ""  # format "lerobot": the mapping JSON (which features are cameras, state, actions, ...)
 
     def __post_init__(self) -> None:
+        if self.format not in DOMAIN_FORMATS:
+            raise ValueError(f"domain {self.name!r}: format must be one of {DOMAIN_FORMATS}, found {self.format!r}")
+        if (self.format == "lerobot") != bool(self.mapping):
+            raise ValueError(
+                f"domain {self.name!r}: a LeRobot domain (format 'lerobot') needs a mapping file and a zarr one takes "
+                f"none, found format {self.format!r} and mapping {self.mapping!r}"
+            )
         if not 0.0 < self.use_trajectory_ratio <= 1.0:
             raise ValueError(
                 f"domain {self.name!r}: use_trajectory_ratio must be in (0, 1], found {self.use_trajectory_ratio}"
@@ -54,6 +67,13 @@ class DomainConfig:
     @property
     def norm_domain(self) -> str:
         return self.norm_stats_domain_name or self.name
+
+    def mapping_path(self) -> pathlib.Path:
+        """The LeRobot mapping file: absolute as given, else beside the dataset when there, else as given."""
+        p = pathlib.Path(self.mapping)
+        if not p.is_absolute() and (pathlib.Path(self.path) / p).is_file():
+            return pathlib.Path(self.path) / p
+        return p
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,6 +20,7 @@ turns scales into FTP-1 entries: ``floor(scale)`` full copies plus one partial c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 from collections.abc import Mapping
@@ -46,6 +47,8 @@ SOURCE_FIELDS = {
     "enabled",
     "generate",
     "notes",
+    "format",
+    "mapping",
 }
 
 
@@ -93,17 +96,23 @@ def ftp1_mix_scales(
     return out
 
 
-def source_counts(folder: str | pathlib.Path) -> tuple[int, int]:
-    """(episodes, frames) over every ``*.zarr`` in a domain folder (metadata only)."""
+def source_counts(folder: str | pathlib.Path, fmt: str = "zarr") -> tuple[int, int]:
+    """(episodes, frames) over every ``*.zarr`` in a domain folder, or of a LeRobot dataset (metadata only)."""
     from ftp1_jax.data.source import list_zarr_files
+
+    if fmt == "lerobot":
+        from ftp1_jax.data.lerobot_format import LeRobotDataset
+
+        ds = LeRobotDataset(folder)
+        return ds.num_episodes, ds.num_frames
 
     readers = [ZarrEpisodeReader(f) for f in list_zarr_files(folder)]
     return sum(r.num_episodes for r in readers), sum(r.num_frames for r in readers)
 
 
-def count_steps(folder: str | pathlib.Path) -> int:
-    """Total frames of every ``*.zarr`` in a domain folder (metadata only)."""
-    return source_counts(folder)[1]
+def count_steps(folder: str | pathlib.Path, fmt: str = "zarr") -> int:
+    """Total frames of every ``*.zarr`` in a domain folder, or of a LeRobot dataset (metadata only)."""
+    return source_counts(folder, fmt)[1]
 
 
 def source_scales(
@@ -132,7 +141,7 @@ def mixture_domains(mix: Mapping[str, Any], root: str | pathlib.Path) -> list[Do
     steps: dict[str, int] = {}
     if any(s.get("sample_scale") is None for s in sources):  # step counts are only needed to compute scales
         steps = {
-            s["name"]: count_steps(root / s.get("path", s["name"]))
+            s["name"]: count_steps(root / s.get("path", s["name"]), s.get("format", "zarr"))
             for s in sources
             if s.get("group") in groups
         }
@@ -145,6 +154,8 @@ def mixture_domains(mix: Mapping[str, Any], root: str | pathlib.Path) -> list[Do
             norm_stats_domain_name=s.get("norm_stats_domain_name", "") or s["name"],
             sample_scale=scales[s["name"]],
             embodiment=s.get("embodiment", ""),
+            format=s.get("format", "zarr"),
+            mapping=s.get("mapping", ""),
         )
         for s in sources
     ]
@@ -170,13 +181,8 @@ def expand_copies(domains: Sequence[DomainConfig]) -> list[DomainConfig]:
 
 
 def _copy(d: DomainConfig, name: str, ratio: float) -> DomainConfig:
-    return DomainConfig(
-        name=name,
-        path=d.path,
-        use_trajectory_ratio=ratio,
-        norm_stats_domain_name=d.norm_domain,
-        sample_scale=1.0,
-        embodiment=d.embodiment,
+    return dataclasses.replace(
+        d, name=name, use_trajectory_ratio=ratio, norm_stats_domain_name=d.norm_domain, sample_scale=1.0
     )
 
 

@@ -535,6 +535,10 @@ def read_example(
     actions = np.concatenate([r[1], left[1], head_act, supp_act], axis=-1)
     mask = np.concatenate([r[2], left[2], head_mask, supp_mask], axis=-1)
     assert state.shape[-1] == ACTION_DIM
+    recorded = getattr(reader, "recorded_actions", None)  # a store with an action feature (data/lerobot.py)
+    rows = recorded(episode, action_idx, t, spec.action_joint_rep) if recorded is not None else None
+    if rows is not None:
+        actions, mask = rows
     real = actions.shape[0]
     if real < h:
         actions = np.concatenate([actions, np.repeat(actions[-1:], h - real, axis=0)], axis=0)

@@ -3,7 +3,8 @@
 ``DomainSource(domain, spec, stats)`` indexes the frames of a domain folder the way FTP-1 does: ``*.zarr``
 children in ``os.listdir`` order, the first ``int(n_episodes * use_trajectory_ratio)`` episodes of each file,
 every frame of each (minus frames where both ``lefthand_used`` and ``righthand_used`` are false, when both
-keys exist). ``source[i]`` reads frame ``i`` (``data.sample.read_example``), applies the domain's input
+keys exist). A LeRobot domain (``DomainConfig.format = "lerobot"``) is one LeRobot dataset behind the same store
+API (``data.lerobot.LeRobotEpisodeReader``), indexed the same way. ``source[i]`` reads frame ``i`` (``data.sample.read_example``), applies the domain's input
 transforms (``source.transforms``, ``data.transforms.make_transforms``: the same the policy applies) and returns
 the model sample (see ``to_model_sample`` for its keys).
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import os
 import pathlib
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -72,6 +74,20 @@ def to_model_sample(example: dict, *, domain: str, domain_id: int, norm_domain: 
     return out
 
 
+def open_domain(domain: DomainConfig, *, cache_chunks: int = 4) -> tuple[list[pathlib.Path], list[Any]]:
+    """(files, readers) of a domain: one ``ZarrEpisodeReader`` per ``*.zarr`` child, or for a LeRobot domain
+    (``format = "lerobot"``) one ``LeRobotEpisodeReader`` of the dataset folder (the same store API)."""
+    if domain.format == "lerobot":
+        from ftp1_jax.data.lerobot import LeRobotEpisodeReader
+
+        root = pathlib.Path(domain.path)
+        if not root.is_dir():
+            raise DataError(f"domain folder does not exist: {root}")
+        return [root], [LeRobotEpisodeReader(root, domain.mapping_path())]
+    files = list_zarr_files(domain.path)
+    return files, [ZarrEpisodeReader(f, cache_chunks=cache_chunks) for f in files]
+
+
 class DomainSource:
     """Random access to the samples of one domain entry; ``len`` = number of indexed frames."""
 
@@ -93,8 +109,7 @@ class DomainSource:
         self.stats = list(stats) if stats is not None else None
         self.domain_id = domain_id
         self.load_images = load_images
-        self.files = list_zarr_files(domain.path)
-        self.readers = [ZarrEpisodeReader(f, cache_chunks=cache_chunks) for f in self.files]
+        self.files, self.readers = open_domain(domain, cache_chunks=cache_chunks)
         rows = []  # (file, episode, step, counter)
         counter = 0
         keep_set = set(episodes) if episodes is not None else None

@@ -1,6 +1,6 @@
 """Parity tools: run our implementation on a reference fixture folder and write our arrays.
 
-    python -m ftp1_jax.tools.parity {openpi,ftp1,t3,data} --fixture DIR --out PRED.npz
+    python -m ftp1_jax.tools.parity {openpi,ftp1,t3,data,lerobot} --fixture DIR --out PRED.npz
 
 Each kind lives in its own module ``ftp1_jax.tools.parity_<kind>`` exposing
 ``run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]``; it reads only the fixture's
@@ -14,7 +14,7 @@ import importlib
 import pathlib
 import sys
 
-KINDS = ("openpi", "ftp1", "t3", "data")
+KINDS = ("openpi", "ftp1", "t3", "data", "lerobot")
 
 
 def main(argv: list[str] | None = None) -> int:
