@@ -5,7 +5,7 @@ Run in a private environment that has lerobot (never needed by CI or the tests):
 
     # v3.0 (lerobot 0.4.4: the newest release for CPython 3.11; writes codebase version v3.0)
     python -m venv /tmp/lr3 && /tmp/lr3/bin/pip install lerobot==0.4.4
-    /tmp/lr3/bin/python tests/data/lerobot_fixtures/make_fixtures.py v30_video_av1 v30_video_h264 v30_images
+    /tmp/lr3/bin/python tests/data/lerobot_fixtures/make_fixtures.py v30_video_av1 v30_images
     # v2.1 (lerobot 0.3.3: the last release that writes codebase version v2.1; 0.4.0 moved to v3.0)
     python -m venv /tmp/lr21 && /tmp/lr21/bin/pip install lerobot==0.3.3
     /tmp/lr21/bin/python tests/data/lerobot_fixtures/make_fixtures.py v21_video_h264
@@ -98,7 +98,10 @@ def write(name: str) -> None:
     rng = np.random.default_rng(0)
     for e, (n, task) in enumerate(zip(LENGTHS, TASKS)):
         for k in range(n):
-            ds.add_frame({**frame(e, k, rng), "task": task})
+            try:
+                ds.add_frame({**frame(e, k, rng), "task": task})
+            except TypeError:  # lerobot 0.3.3: add_frame(frame, task)
+                ds.add_frame(frame(e, k, rng), task)
         ds.save_episode()
     if hasattr(ds, "finalize"):
         ds.finalize()
