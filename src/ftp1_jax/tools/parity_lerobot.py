@@ -5,7 +5,7 @@
 Reads only ``DIR/dataset`` (a LeRobot v2.1 or v3.0 dataset; never the fixture's reference arrays). Writes one
 array per feature under its LeRobot name, frames stacked in global-index order: numbers as stored
 ((N, *shape), the stored dtype), ``video`` and ``image`` features as (N, H, W, 3) uint8; plus ``episode_index``,
-``frame_index``, ``index`` (int64) and ``task`` (the frame's task, ``<U``). Any LeRobot dataset can be checked
+``frame_index``, ``index``, ``task_index`` (int64), ``timestamp`` (float32, s) and ``task`` (the frame's task, ``<U``). Any LeRobot dataset can be checked
 this way against lerobot's own decoding (``tests/data/lerobot_fixtures/make_fixtures.py`` writes that side).
 """
 
@@ -21,7 +21,7 @@ from ftp1_jax.data.lerobot_format import LeRobotDataset
 
 def read_all(ds: LeRobotDataset) -> dict[str, np.ndarray]:
     """Every feature (and ``episode_index``, ``frame_index``, ``index``, ``task``) over all frames of ``ds``."""
-    names = [n for n in ds.features if n not in BOOKKEEPING] + ["episode_index", "frame_index", "index"]
+    names = [n for n in ds.features if n not in BOOKKEEPING] + list(BOOKKEEPING)
     parts: dict[str, list[np.ndarray]] = {n: [] for n in [*names, "task"]}
     for e in range(ds.num_episodes):
         lo, hi = int(ds.episode_starts[e]), int(ds.episode_ends[e])
@@ -29,8 +29,9 @@ def read_all(ds: LeRobotDataset) -> dict[str, np.ndarray]:
             parts[n].append(np.asarray(ds.read(n, lo, hi)))
         parts["task"].append(ds.task_strings(lo, hi))
     out = {n: np.concatenate(v, 0) for n, v in parts.items() if v}
-    for n in ("episode_index", "frame_index", "index"):
+    for n in ("episode_index", "frame_index", "index", "task_index"):
         out[n] = out[n].astype(np.int64).reshape(-1)
+    out["timestamp"] = out["timestamp"].reshape(-1)
     return out
 
 
