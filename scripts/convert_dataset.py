@@ -19,7 +19,9 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="kind", required=True)
     lr = sub.add_parser("lerobot-to-zarr", help="a LeRobot v2.1 / v3.0 dataset into one FTP-1 zarr store")
     lr.add_argument("src", help="LeRobot dataset folder")

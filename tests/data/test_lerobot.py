@@ -26,7 +26,6 @@ from ftp1_jax.data.source import DomainSource
 from ftp1_jax.data.video import codec_available
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 from ftp1_jax.tools import parity
-from ftp1_jax.tools.parity_lerobot import read_all
 
 FIXTURES = pathlib.Path(__file__).resolve().parent / "lerobot_fixtures"
 NAMES = ("v30_video_av1", "v30_images", "v21_video_h264")
@@ -81,8 +80,9 @@ def test_parity_cli_equals_lerobots_own_decoding(name, tmp_path):
 
 
 def test_reader_metadata_per_version():
-    v3, v2 = LeRobotDataset(FIXTURES / "v30_video_av1" / "dataset"), LeRobotDataset(
-        FIXTURES / "v21_video_h264" / "dataset"
+    v3, v2 = (
+        LeRobotDataset(FIXTURES / "v30_video_av1" / "dataset"),
+        LeRobotDataset(FIXTURES / "v21_video_h264" / "dataset"),
     )
     for ds in (v3, v2):
         assert ds.num_episodes == 3 and ds.num_frames == 28
@@ -125,7 +125,9 @@ def test_parquet_tables_are_bounded_by_the_lru():
 
 # ------------------------------------------------------------------------------------------ mapping and samples
 def _source(name: str, mapping: pathlib.Path = MAPPING, horizon: int = 4, **spec) -> DomainSource:
-    dom = DomainConfig(name="LR", path=str(FIXTURES / name / "dataset"), format="lerobot", mapping=str(mapping))
+    dom = DomainConfig(
+        name="LR", path=str(FIXTURES / name / "dataset"), format="lerobot", mapping=str(mapping)
+    )
     return DomainSource(dom, SampleSpec(action_horizon=horizon, image_size=(32, 48), **spec), None)
 
 
@@ -199,16 +201,30 @@ def test_feature_of_the_wrong_shape_names_the_feature():
             FIXTURES / "v30_video_av1" / "dataset",
             _mapping(state={"feature": "observation.tactile", "robot": "arm7_gripper"}),
         )
-    bad_tactile = [{"feature": "observation.tactile", "side": "right", "group": "x", "sensor": "ATI-Mini45", "areas": [15]}]
-    with pytest.raises(DataError, match=r"right_tactile_x \(sensor ATI-Mini45.*observation.tactile.*expected \(1, 6\)"):
+    bad_tactile = [
+        {
+            "feature": "observation.tactile",
+            "side": "right",
+            "group": "x",
+            "sensor": "ATI-Mini45",
+            "areas": [15],
+        }
+    ]
+    with pytest.raises(
+        DataError, match=r"right_tactile_x \(sensor ATI-Mini45.*observation.tactile.*expected \(1, 6\)"
+    ):
         LeRobotEpisodeReader(FIXTURES / "v30_video_av1" / "dataset", _mapping(tactile=bad_tactile))
     with pytest.raises(DataError, match=r"camera camera_main_rgb maps to feature 'action'"):
-        LeRobotEpisodeReader(FIXTURES / "v30_video_av1" / "dataset", _mapping(cameras={"camera_main_rgb": "action"}))
+        LeRobotEpisodeReader(
+            FIXTURES / "v30_video_av1" / "dataset", _mapping(cameras={"camera_main_rgb": "action"})
+        )
 
 
 def test_bad_mapping_fields_are_named():
     with pytest.raises(ValueError, match="not in the sensor registry"):
-        _mapping(tactile=[{"feature": "f", "side": "right", "group": "g", "sensor": "NoSuchSensor", "areas": [0]}])
+        _mapping(
+            tactile=[{"feature": "f", "side": "right", "group": "g", "sensor": "NoSuchSensor", "areas": [0]}]
+        )
     with pytest.raises(ValueError, match="wrist-pose or head dim"):
         _mapping(state={"feature": "observation.state", "robot": {"state_dims": ["0:8"]}})
     with pytest.raises(ValueError, match="unknown mapping fields"):
@@ -218,10 +234,15 @@ def test_bad_mapping_fields_are_named():
 def test_video_shorter_than_its_index(tmp_path):
     root = _copy("v21_video_h264", tmp_path)
     videos = root / "videos" / "chunk-000" / CAMERAS[0]
-    shutil.copy(videos / "episode_000002.mp4", videos / "episode_000001.mp4")  # 7 frames for a 12-frame episode
+    shutil.copy(
+        videos / "episode_000002.mp4", videos / "episode_000001.mp4"
+    )  # 7 frames for a 12-frame episode
     ds = LeRobotDataset(root)
     ds.read(CAMERAS[0], 9 + 6, 9 + 7)  # frames the short video has
-    with pytest.raises(DataError, match=r"video is shorter than its index.*episode_000001.mp4.*key=observation.images.top, episode=1"):
+    with pytest.raises(
+        DataError,
+        match=r"video is shorter than its index.*episode_000001.mp4.*key=observation.images.top, episode=1",
+    ):
         ds.read(CAMERAS[0], 9 + 10, 9 + 11)
 
 
@@ -233,7 +254,10 @@ def test_v3_video_shorter_than_its_index(tmp_path):
     shifted = pa.array([x + 1.0 for x in t.column(col).to_pylist()], t.schema.field(col).type)
     pq.write_table(t.set_column(t.column_names.index(col), col, shifted), path)
     ds = LeRobotDataset(root)
-    with pytest.raises(DataError, match=r"video is shorter than its index.*file-000.mp4.*key=observation.images.wrist, episode=2"):
+    with pytest.raises(
+        DataError,
+        match=r"video is shorter than its index.*file-000.mp4.*key=observation.images.wrist, episode=2",
+    ):
         ds.read(CAMERAS[1], 27, 28)
 
 
@@ -254,7 +278,10 @@ def test_a_missing_column_names_the_file_and_episode(tmp_path):
     pq.write_table(t.drop(["action"]), path)
     ds = LeRobotDataset(root)
     ds.read("action", 0, 9)
-    with pytest.raises(DataError, match=r"missing LeRobot feature 'action' in the data file.*episode_000001.parquet.*episode=1"):
+    with pytest.raises(
+        DataError,
+        match=r"missing LeRobot feature 'action' in the data file.*episode_000001.parquet.*episode=1",
+    ):
         ds.read("action", 9, 21)
 
 
@@ -292,10 +319,83 @@ def test_convert_dataset_script(tmp_path):
     import runpy
 
     dst = tmp_path / "out.zarr"
-    argv = ["lerobot-to-zarr", str(FIXTURES / "v21_video_h264" / "dataset"), str(dst), "--mapping", str(MAPPING)]
+    argv = [
+        "lerobot-to-zarr",
+        str(FIXTURES / "v21_video_h264" / "dataset"),
+        str(dst),
+        "--mapping",
+        str(MAPPING),
+    ]
     mod = runpy.run_path(str(pathlib.Path(__file__).resolve().parents[2] / "scripts" / "convert_dataset.py"))
     assert mod["main"]([*argv, "--actions-from-state", "--image-codec", "none"]) == 0
     z = ZarrEpisodeReader(dst)
     ref = _reference("v21_video_h264")
     np.testing.assert_array_equal(z.read_range("right_wrist_camera_rgb", 0, 28), ref[CAMERAS[1]])
     np.testing.assert_array_equal(z.read_range("right_tactile_data_xela", 0, 28), ref["observation.tactile"])
+
+
+# ------------------------------------------------------------------------------------------ end to end
+@pytest.mark.slow
+def test_train_toy_on_a_lerobot_domain_mixed_with_a_zarr_domain(tmp_path):
+    """scripts/compute_norm_stats.py and scripts/train.py on a mixture of a zarr domain and a LeRobot domain."""
+    import subprocess
+    import sys
+
+    from ftp1_jax.data.generate import write_synthetic_dataset
+
+    repo = pathlib.Path(__file__).resolve().parents[2]
+    write_synthetic_dataset(
+        tmp_path / "zarr" / "a.zarr",
+        num_episodes=2,
+        episode_lengths=[16, 20],
+        sensors=[{"sensor": "ATI-Mini45", "group": "wristft", "areas": [15]}],
+        cameras=["camera_main_rgb"],
+        camera_size=(32, 32),
+    )
+    domains = (
+        f'{{ name = "ToyZarr", path = "{tmp_path / "zarr"}" }}, '
+        f'{{ name = "ToyLeRobot", path = "{FIXTURES / "v30_video_av1" / "dataset"}", format = "lerobot", '
+        f'mapping = "{MAPPING}" }}'
+    )
+    data = (
+        f'[data]\nmixture = ""\nroot = ""\ndomains = [{domains}]\nnorm_stats_dir = "{tmp_path / "stats"}"\n'
+        "action_horizon = 4\nimage_size = [28, 28]\ncache_chunks = 64\n"
+    )
+    (tmp_path / "data.toml").write_text(data)
+    model = (
+        '[model]\nimage_keys = ["camera_main_rgb_0", "right_wrist_camera_rgb_0"]\ntactile_sensors = [{ sensor = "ATI-Mini45", type = "state", shape = [6] }, '
+        '{ sensor = "XelaUSkin", type = "matrix", shape = [4, 4, 3] }]\n'
+    )
+    (tmp_path / "train.toml").write_text(f'base = "ftp1_toy"\nnum_train_steps = 4\n{model}{data}')
+    done = subprocess.run(
+        [sys.executable, "scripts/compute_norm_stats.py", "--data-config", str(tmp_path / "data.toml")],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    stats = json.loads(
+        (tmp_path / "stats" / "ToyLeRobot" / "independent_norm_stats_all_t0_zscore.json").read_text()
+    )
+    ref = _reference("v30_video_av1")
+    # the LeRobot domain's state stats are those of its state feature, placed in the unified dims
+    mean = np.asarray(stats["params"]["state"]["mean"])
+    np.testing.assert_allclose(
+        mean[[*range(9, 16), 44]], ref["observation.state"].astype(np.float64).mean(0), atol=1e-6
+    )
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "scripts/train.py",
+        f"--config={tmp_path / 'train.toml'}",
+        f"--checkpoint_dir={run}",
+        "--logging.log_interval=1",
+        "--checkpoint.save_interval=4",
+        "--schedule.warmup_steps=1",
+    ]
+    done = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in records if "loss" in r]
+    assert len(losses) == 4 and all(np.isfinite(losses)), losses

@@ -45,7 +45,11 @@ def convert_lerobot_to_zarr(
             "future states); pass --actions-from-state to convert anyway, or train on the LeRobot domain directly"
         )
     string_keys = [k for k in reader.keys if reader.dtype(k).kind == "U"]
-    texts = [*reader.dataset.tasks.values(), reader.mapping.prompt or "", *(g.sensor for g in reader.mapping.tactile)]
+    texts = [
+        *reader.dataset.tasks.values(),
+        reader.mapping.prompt or "",
+        *(g.sensor for g in reader.mapping.tactile),
+    ]
     width = max(STRING_WIDTH, *(len(t) for t in texts))  # every string of any episode fits the first's width
     frames = 0
     try:

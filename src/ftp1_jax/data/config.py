@@ -51,7 +51,9 @@ class DomainConfig:
 
     def __post_init__(self) -> None:
         if self.format not in DOMAIN_FORMATS:
-            raise ValueError(f"domain {self.name!r}: format must be one of {DOMAIN_FORMATS}, found {self.format!r}")
+            raise ValueError(
+                f"domain {self.name!r}: format must be one of {DOMAIN_FORMATS}, found {self.format!r}"
+            )
         if (self.format == "lerobot") != bool(self.mapping):
             raise ValueError(
                 f"domain {self.name!r}: a LeRobot domain (format 'lerobot') needs a mapping file and a zarr one takes "

@@ -115,7 +115,9 @@ class LeRobotMapping:
             raise ValueError(f"{source}: unknown mapping fields {unknown}; known: {list(MAPPING_FIELDS)}")
         cams = d.get("cameras") or {}
         if not isinstance(cams, Mapping) or not cams:
-            raise ValueError(f"{source}: 'cameras' must map FTP-1 camera keys {list(CAMERA_KEYS)} to features")
+            raise ValueError(
+                f"{source}: 'cameras' must map FTP-1 camera keys {list(CAMERA_KEYS)} to features"
+            )
         bad = sorted(set(cams) - set(CAMERA_KEYS))
         if bad:
             raise ValueError(f"{source}: cameras {bad} are not FTP-1 camera keys {list(CAMERA_KEYS)}")
@@ -144,7 +146,9 @@ class LeRobotMapping:
             if miss:
                 raise ValueError(f"{source}: tactile[{i}] lacks {miss}")
             if g["side"] not in SIDE_OFFSETS:
-                raise ValueError(f"{source}: tactile[{i}].side must be 'right' or 'left', found {g['side']!r}")
+                raise ValueError(
+                    f"{source}: tactile[{i}].side must be 'right' or 'left', found {g['side']!r}"
+                )
             if not sensor_registry.has_sensor(str(g["sensor"])):
                 raise ValueError(
                     f"{source}: tactile[{i}].sensor {g['sensor']!r} is not in the sensor registry "
@@ -295,7 +299,9 @@ class LeRobotEpisodeReader:
         shape = self.dataset.feature_shape(g.feature)
         n = len(g.areas)
         if reg.type == "image":
-            ok = (len(shape) == 3 and shape[2] == 3 and n == 1) or (len(shape) == 4 and shape[0] == n and shape[3] == 3)
+            ok = (len(shape) == 3 and shape[2] == 3 and n == 1) or (
+                len(shape) == 4 and shape[0] == n and shape[3] == 3
+            )
             want = f"(H, W, 3) with one area, or ({n}, H, W, 3)"
         else:
             ok = f["dtype"] not in ("video", "image", "string") and shape in ((n, *reg.shape),) + (
@@ -314,7 +320,10 @@ class LeRobotEpisodeReader:
         elif per_area is None:
             per_area = (1, *shape)
         self._keys[base.format("data")] = ("tactile", (g.feature, per_area))
-        self._shapes[base.format("data")] = (per_area, np.dtype(np.uint8 if reg.type == "image" else np.float64))
+        self._shapes[base.format("data")] = (
+            per_area,
+            np.dtype(np.uint8 if reg.type == "image" else np.float64),
+        )
         self._keys[base.format("area")] = ("constant", np.asarray(g.areas, np.int64))
         self._shapes[base.format("area")] = ((n,), np.dtype(np.int64))
         self._keys[base.format("sensor")] = ("constant", np.array(g.sensor))
@@ -388,7 +397,9 @@ class LeRobotEpisodeReader:
         if kind == "camera":
             return self.dataset.read(payload, start, stop)
         if kind == "state":
-            return np.asarray(self.dataset.read(self.mapping.state_feature, start, stop), np.float64)[:, payload]
+            return np.asarray(self.dataset.read(self.mapping.state_feature, start, stop), np.float64)[
+                :, payload
+            ]
         feature, per_area = payload
         values = self.dataset.read(feature, start, stop)
         return values.reshape(n, *per_area)

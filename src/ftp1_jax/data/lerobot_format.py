@@ -76,8 +76,10 @@ def _column_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], dtype
     while True:
         if isinstance(arr, pa.ExtensionArray):
             arr = arr.storage
-        elif pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(
-            arr.type
+        elif (
+            pa.types.is_list(arr.type)
+            or pa.types.is_large_list(arr.type)
+            or pa.types.is_fixed_size_list(arr.type)
         ):
             arr = arr.flatten()
         else:
@@ -149,7 +151,9 @@ class LeRobotDataset:
         meta = self.root / "meta"
         files = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
-            raise DataError(f"no episode metadata (meta/episodes/chunk-*/file-*.parquet): file={meta / 'episodes'}")
+            raise DataError(
+                f"no episode metadata (meta/episodes/chunk-*/file-*.parquet): file={meta / 'episodes'}"
+            )
         rows: list[dict[str, Any]] = []
         for f in files:
             cols = [c for c in pq.read_schema(f).names if not c.startswith("stats/")]
@@ -220,7 +224,9 @@ class LeRobotDataset:
         """The parquet file that holds ``episode``'s rows."""
         if self.v3:
             m = self._episode_meta[episode]
-            rel = self.info["data_path"].format(chunk_index=m["data/chunk_index"], file_index=m["data/file_index"])
+            rel = self.info["data_path"].format(
+                chunk_index=m["data/chunk_index"], file_index=m["data/file_index"]
+            )
         else:
             ep = int(self.episode_index[episode])
             chunk = ep // int(self.info.get("chunks_size", 1000))
@@ -263,7 +269,12 @@ class LeRobotDataset:
         index = table.column("index").to_numpy().astype(np.int64)
         if index.size and np.any(np.diff(index) != 1):
             raise DataError(f"parquet 'index' column is not contiguous: file={path}")
-        entry = {"table": table, "first": int(index[0]) if index.size else 0, "rows": int(index.size), "np": {}}
+        entry = {
+            "table": table,
+            "first": int(index[0]) if index.size else 0,
+            "rows": int(index.size),
+            "np": {},
+        }
         with self._tables_lock:
             self._tables[path] = entry
             while len(self._tables) > self.max_open_files:
@@ -278,7 +289,9 @@ class LeRobotDataset:
     def _rows(self, episode: int, lo: int, hi: int) -> tuple[dict[str, Any], int, int]:
         start, end = int(self.episode_starts[episode]), int(self.episode_ends[episode])
         if not start <= lo <= hi <= end:
-            raise DataError(f"frames [{lo}, {hi}) outside the episode's [{start}, {end}): {self._episode_loc(episode)}")
+            raise DataError(
+                f"frames [{lo}, {hi}) outside the episode's [{start}, {end}): {self._episode_loc(episode)}"
+            )
         path = self.data_file(episode)
         entry = self._table(path)
         r0, r1 = lo - entry["first"], hi - entry["first"]

@@ -53,7 +53,7 @@ def mixture_table(
                 f"mixture source {s['name']!r}: folder {folder} does not exist "
                 "(pass --skip-missing to drop absent sources, as FTP-1's mix_datasets.py does)"
             )
-        counts[s["name"]] = source_counts(folder)
+        counts[s["name"]] = source_counts(folder, s.get("format", "zarr"))
     present = [s for s in sources if s["name"] in counts]
     groups = mix.get("groups", {})
     scales = source_scales(present, {name: c[1] for name, c in counts.items()}, groups)

@@ -40,7 +40,11 @@ def features(image_dtype: str) -> dict:
     return {
         "observation.images.top": dict(cam),
         "observation.images.wrist": dict(cam),
-        "observation.state": {"dtype": "float32", "shape": (8,), "names": [f"j{i}" for i in range(7)] + ["grip"]},
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (8,),
+            "names": [f"j{i}" for i in range(7)] + ["grip"],
+        },
         "action": {"dtype": "float32", "shape": (8,), "names": [f"j{i}" for i in range(7)] + ["grip"]},
         "observation.tactile": {"dtype": "float32", "shape": (2, 4, 4, 3), "names": None},
     }
@@ -48,7 +52,9 @@ def features(image_dtype: str) -> dict:
 
 def frame(episode: int, k: int, rng: np.random.Generator) -> dict:
     y, x = np.mgrid[0:H, 0:W]
-    top = np.stack([(x * 5 + k * 7 + episode * 30) % 256, (y * 7 + k * 3) % 256, (x + y + 40 * episode) % 256], -1)
+    top = np.stack(
+        [(x * 5 + k * 7 + episode * 30) % 256, (y * 7 + k * 3) % 256, (x + y + 40 * episode) % 256], -1
+    )
     wrist = np.stack([(y * 6 + k * 9) % 256, (x * 4 + episode * 50) % 256, ((x - y) * 3 + k * 5) % 256], -1)
     t = k / 10.0
     state = np.concatenate([np.sin(t + np.arange(7) * 0.3 + episode), [0.02 + 0.01 * np.cos(t)]])
@@ -75,13 +81,22 @@ def write(name: str) -> None:
     kwargs = {} if images else {"vcodec": vcodec}
     try:
         ds = LeRobotDataset.create(
-            repo_id=f"ftp1_jax/{name}", fps=FPS, features=features("image" if images else "video"), root=root,
-            robot_type="arm7_gripper", use_videos=not images, **kwargs,
+            repo_id=f"ftp1_jax/{name}",
+            fps=FPS,
+            features=features("image" if images else "video"),
+            root=root,
+            robot_type="arm7_gripper",
+            use_videos=not images,
+            **kwargs,
         )
     except TypeError:  # lerobot 0.3.3's create() has no vcodec; its encoder takes it per call
         ds = LeRobotDataset.create(
-            repo_id=f"ftp1_jax/{name}", fps=FPS, features=features("image" if images else "video"), root=root,
-            robot_type="arm7_gripper", use_videos=not images,
+            repo_id=f"ftp1_jax/{name}",
+            fps=FPS,
+            features=features("image" if images else "video"),
+            root=root,
+            robot_type="arm7_gripper",
+            use_videos=not images,
         )
         import lerobot.datasets.video_utils as vu
 
@@ -131,7 +146,9 @@ def write(name: str) -> None:
                 "lerobot": lerobot.__version__,
                 "codebase_version": info["codebase_version"],
                 "video_backend": getattr(back, "video_backend", None) if not images else None,
-                "codec": None if images else info["features"]["observation.images.top"]["info"]["video.codec"],
+                "codec": None
+                if images
+                else info["features"]["observation.images.top"]["info"]["video.codec"],
                 "frames": len(back),
             },
             indent=2,
