@@ -182,6 +182,27 @@ def test_a_domain_mapping_is_found_beside_the_dataset(tmp_path):
         DomainConfig(name="LR", path=str(root), format="rlds")
 
 
+def test_a_mixture_source_can_be_a_lerobot_dataset(tmp_path):
+    from ftp1_jax.data.config import DataConfig
+    from ftp1_jax.data.mixture import resolve_domains
+    from ftp1_jax.data.mixture import source_counts
+
+    source = {"name": "LR", "path": "v30_video_av1/dataset", "format": "lerobot", "mapping": str(MAPPING)}
+    mix = tmp_path / "mix.json"
+    mix.write_text(json.dumps({"sources": [{**source, "sample_scale": 1.5}]}))
+    entries = resolve_domains(DataConfig(mixture=str(mix), root=str(FIXTURES), action_horizon=2))
+    assert [(d.name, d.format, d.use_trajectory_ratio) for d in entries] == [
+        ("LR_copy0", "lerobot", 1.0),
+        ("LR_copy1_partial", "lerobot", 0.5),
+    ]
+    spec = SampleSpec(action_horizon=2)
+    assert [len(DomainSource(d, spec, None)) for d in entries] == [
+        28,
+        9,
+    ]  # the partial copy: int(3 * 0.5) episodes
+    assert source_counts(FIXTURES / "v30_video_av1" / "dataset", "lerobot") == (3, 28)
+
+
 # ------------------------------------------------------------------------------------------ bad input
 def _mapping(**override) -> LeRobotMapping:
     d = json.loads(MAPPING.read_text())

@@ -3,7 +3,7 @@
 ``VideoPool(max_open)`` hands out one ``VideoDecoder`` per file and closes the least recently used one when more
 than ``max_open`` are open. ``VideoDecoder.frames(timestamps)`` returns (K, H, W, 3) uint8 RGB frames, each the
 frame whose presentation time is nearest the requested one (within ``tolerance_s``, LeRobot's rule). A request
-ahead of the last decoded frame, within ``max_forward_s``, decodes forward from there; any other request seeks
+ahead of the last decoded frame by at most ``max_forward_frames``, decodes forward from there; any other request seeks
 to the keyframe before it. Reopening a large video for every sample (a known pitfall of other loaders) never
 happens: a file is opened once while it stays in the pool.
 
@@ -41,10 +41,9 @@ def codec_available(name: str) -> bool:
 class VideoDecoder:
     """One open mp4 file (its first video stream); ``frames`` as in the module docstring."""
 
-    def __init__(self, path: str | os.PathLike, *, tolerance_s: float = 1e-4, max_forward_s: float = 1.0):
+    def __init__(self, path: str | os.PathLike, *, tolerance_s: float = 1e-4, max_forward_frames: int = 4):
         self.path = pathlib.Path(path)
         self.tolerance_s = float(tolerance_s)
-        self.max_forward_s = float(max_forward_s)
         if not self.path.is_file():
             raise DataError(f"video file does not exist: file={self.path}")
         try:
@@ -64,6 +63,10 @@ class VideoDecoder:
                 f"unknown video codec {self.codec!r}: this PyAV build has no decoder for it: file={self.path}"
             )
         self._time_base = fractions.Fraction(self._stream.time_base)
+        rate = self._stream.average_rate or self._stream.guessed_rate
+        # decode forward instead of seeking when the frame asked for is at most this far ahead (LeRobot writes a
+        # keyframe every 2 frames, so a seek costs at most one extra frame; past a few frames seeking wins)
+        self.max_forward_s = float(max_forward_frames) / float(rate) if rate else 0.0
         self._iter = None
         self._last_time = None  # presentation time of the last decoded frame, s
         self._recent: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()
