@@ -161,6 +161,22 @@ def test_samples_follow_the_mapping_and_ftp1_rules(name):
         assert s["tactile_type/right_tactile_xela"] == "matrix"
 
 
+def test_an_image_tactile_group_from_a_video_feature():
+    gel = {"feature": CAMERAS[1], "side": "right", "group": "gel", "sensor": "GelSightMini", "areas": [3]}
+    reader = LeRobotEpisodeReader(FIXTURES / "v30_video_av1" / "dataset", _mapping(tactile=[gel]))
+    assert reader.shape("right_tactile_data_gel") == (28, 1, 32, 48, 3)
+    dom = DomainConfig(name="LR", path=str(reader.path), format="lerobot", mapping=str(MAPPING))
+    src = DomainSource(dom, SampleSpec(action_horizon=2, tactile_image_size=(32, 48)), None)
+    src.readers = [reader]
+    s, ref = src[12], _reference("v30_video_av1")
+    np.testing.assert_array_equal(s["tactile/right_tactile_gel"][0, 0], ref[CAMERAS[1]][12])
+    assert s["tactile_area/right_tactile_gel"].tolist() == [3]
+    assert s["tactile_type/right_tactile_gel"] == "image"
+    # the arm7_gripper layout has no left hand, and FTP-1 zeroes a side without hand joints: refused, not dropped
+    with pytest.raises(DataError, match=r"left_tactile_gel: the robot layout fills no left arm or hand dims"):
+        LeRobotEpisodeReader(reader.path, _mapping(tactile=[{**gel, "side": "left"}]))
+
+
 def test_future_state_actions_are_the_zarr_rule():
     src, ref = _source("v30_video_av1", MAPPING_STATE), _reference("v30_video_av1")
     state = ref["observation.state"].astype(np.float64)

@@ -5,5 +5,7 @@ imagecodecs registration), ``sensors`` (tactile sensor registry from ``configs/s
 (OpenCV-exact bilinear), ``sample`` (one FTP-1 sample from an episode), ``normalize`` (FTP-1 stats files and
 pure normalize/unnormalize), ``norm_stats`` (streamed stats), ``config`` (``DataConfig``), ``mixture``
 (``configs/data/`` mixtures, sampling scales), ``source`` (one domain as a Grain source), ``pipeline``
-(one-domain device batches, resumable), ``generate`` (synthetic datasets). See ``docs/data.md``.
+(one-domain device batches, resumable), ``generate`` (synthetic datasets), ``video`` (mp4 frames by timestamp,
+PyAV, pooled decoders), ``lerobot_format`` (LeRobot v2.1 / v3.0 on disk) and ``lerobot`` (a LeRobot dataset
+through a mapping file, as an FTP-1 store). See ``docs/data.md``.
 """

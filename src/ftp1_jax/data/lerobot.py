@@ -280,6 +280,12 @@ class LeRobotEpisodeReader:
             self._keys["sub_task_instruction"] = ("constant", np.array(m.prompt))
             self._shapes["sub_task_instruction"] = ((), np.dtype(str))
         for g in m.tactile:
+            if f"{g.side}_hand_joints" not in self._keys:
+                raise DataError(
+                    f"tactile group {g.side}_tactile_{g.group}: the robot layout fills no {g.side} arm or hand dims, "
+                    f"and FTP-1 reads a side's tactile only with its hand joints (a side without them is all zero): "
+                    f"{loc}, key={g.feature}"
+                )
             self._add_tactile(g, loc)
         self.episode_starts = ds.episode_starts
         self.episode_ends = ds.episode_ends
@@ -314,16 +320,13 @@ class LeRobotEpisodeReader:
                 f"feature {g.feature!r} of per-frame shape {shape}, expected {want}: {loc}, key={g.feature}"
             )
         base = f"{g.side}_tactile_{{}}_{g.group}"
-        per_area = shape if reg.type != "image" and len(shape) == len(reg.shape) + 1 else None
         if reg.type == "image":
-            per_area = shape if len(shape) == 4 else (1, *shape)
-        elif per_area is None:
-            per_area = (1, *shape)
+            per_area = shape if len(shape) == 4 else (1, *shape)  # (N, H, W, 3)
+        else:
+            per_area = shape if len(shape) == len(reg.shape) + 1 else (1, *shape)  # (N, *per-area shape)
+        stored = np.dtype(np.uint8) if f["dtype"] in ("video", "image") else np.dtype(f["dtype"])
         self._keys[base.format("data")] = ("tactile", (g.feature, per_area))
-        self._shapes[base.format("data")] = (
-            per_area,
-            np.dtype(np.uint8 if reg.type == "image" else np.float64),
-        )
+        self._shapes[base.format("data")] = (per_area, stored)
         self._keys[base.format("area")] = ("constant", np.asarray(g.areas, np.int64))
         self._shapes[base.format("area")] = ((n,), np.dtype(np.int64))
         self._keys[base.format("sensor")] = ("constant", np.array(g.sensor))

@@ -68,12 +68,14 @@ class VideoDecoder:
         # keyframe every 2 frames, so a seek costs at most one extra frame; past a few frames seeking wins)
         self.max_forward_s = float(max_forward_frames) / float(rate) if rate else 0.0
         self._iter = None
+        self.closed = False
         self._last_time = None  # presentation time of the last decoded frame, s
         self._recent: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()
 
     def close(self) -> None:
         """Close the file (the decoder cannot be used afterwards)."""
         self._iter = None
+        self.closed = True
         self._container.close()
 
     def _time(self, frame: av.VideoFrame) -> float:
@@ -171,9 +173,11 @@ class VideoPool:
 
     def decode(self, path: str | os.PathLike, timestamps: np.ndarray) -> np.ndarray:
         """Frames of ``path`` at ``timestamps`` (s): (K, H, W, 3) uint8."""
-        dec, lock = self._get(pathlib.Path(path))
-        with lock:
-            return dec.frames(timestamps)
+        while True:
+            dec, lock = self._get(pathlib.Path(path))
+            with lock:
+                if not dec.closed:  # evicted by another thread between the hand-out and the lock: reopen
+                    return dec.frames(timestamps)
 
     def codec(self, path: str | os.PathLike) -> str:
         """The codec name of ``path``'s video stream."""
