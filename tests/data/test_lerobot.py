@@ -436,3 +436,23 @@ def test_train_toy_on_a_lerobot_domain_mixed_with_a_zarr_domain(tmp_path):
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if "loss" in r]
     assert len(losses) == 4 and all(np.isfinite(losses)), losses
+
+
+def test_threaded_grain_reads_equal_unthreaded():
+    from ftp1_jax.data.config import DataConfig
+    from ftp1_jax.data.pipeline import make_domain_batch_iterator
+
+    dom = DomainConfig(
+        name="LR", path=str(FIXTURES / "v30_video_av1" / "dataset"), format="lerobot", mapping=str(MAPPING)
+    )
+    batches = []
+    for threads in (0, 3):
+        cfg = DataConfig(
+            domains=(dom,), action_horizon=4, image_size=(32, 48), num_read_threads=threads, prefetch=3
+        )
+        it = make_domain_batch_iterator(cfg, batch_size=4, normalize=False)
+        batches.append([next(it)[0] for _ in range(6)])
+    for a, b in zip(*batches):
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
