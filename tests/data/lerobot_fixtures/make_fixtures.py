@@ -10,6 +10,8 @@ Run in a private environment that has lerobot (never needed by CI or the tests):
     python -m venv /tmp/lr21 && /tmp/lr21/bin/pip install lerobot==0.3.3
     /tmp/lr21/bin/python tests/data/lerobot_fixtures/make_fixtures.py v21_video_h264
 
+lerobot decodes videos with torchcodec, which needs the system's FFmpeg libraries (here Debian's 5.1:
+``apt-get install libavcodec-dev libavformat-dev libavutil-dev libswscale-dev libavdevice-dev libavfilter-dev``).
 Each ``<name>/`` gets ``dataset/`` (the LeRobot dataset as lerobot wrote it) and ``reference.npz``: every frame
 by global index as ``lerobot.datasets.lerobot_dataset.LeRobotDataset.__getitem__`` returns it (videos and images
 turned back from float CHW in [0, 1] to uint8 HWC with ``round(x * 255)``), under each feature's LeRobot name,
