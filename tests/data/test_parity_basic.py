@@ -1,9 +1,14 @@
 """Our samples for ftp1_zarr_fixtures/basic against FTP-1's reference samples.
 
-Tolerances: integers, masks and strings exact; floats max|err| <= 1e-5 * max(1, max|ref|), and 0 in practice
-(asserted); lossless images exact (cameras are stored at 224x224 so nothing is resized; image tactile is
-resized by our OpenCV-exact bilinear, which is bitwise equal to cv2.resize here). State dims the README lists
-as float-rounding noise (std < 1e-6) are compared through the raw arrays only.
+Tolerances: integers, masks and strings exact; floats max|err| <= 1e-5 * max(1, max|ref|), the figures printed.
+Float state and actions pass through sin/cos/arctan2 and reductions (rotations, relative poses), whose last
+bit depends on the CPU and on numpy's SIMD or libm build: on one machine they are bitwise equal to the
+reference, on another one float64 ulp (2.2e-16) away, so no test claims bitwise floats. Lossless images are
+exact (cameras are stored at 224x224 so nothing is resized; image tactile is resized by our OpenCV-exact
+integer bilinear, which is bitwise equal to cv2.resize here). The float arrays stored only as sha256
+(cameras and tactile) come from the stored values through correctly rounded IEEE operations alone
+(``x/255*2-1``, then the stored statistics), which every CPU rounds alike, so their hashes hold. State dims the README lists as float-rounding noise (std < 1e-6) are compared through the raw
+arrays only.
 
 Lossy images: arrays decoded from a key whose zarr codec is lossy (``ZarrEpisodeReader.is_lossy``: here the
 JPEG XL ``camera_ego_rgb``) may differ by one uint8 step (2/255 after ``x/255*2-1``) from the reference,
@@ -139,9 +144,10 @@ def test_every_reference_array_is_reproduced(parity_arrays, reference, lossy):
             err = float(np.max(np.abs(got.astype(np.float64) - ref.astype(np.float64)))) if ref.size else 0.0
             assert err <= _tol(ref), (key, err)
             worst[field.split("/")[0]] = max(worst.get(field.split("/")[0], 0.0), err)
-    # Everything decoded losslessly is bitwise in practice; keep the figures visible in -rA output.
+    # Within tolerance, not bitwise: the float fields' last bit depends on the CPU (module docstring). Keep the
+    # figures visible in -rA output.
     print("max abs error per field:", worst, "; uint8 steps of lossy-decoded arrays:", lossy_steps)
-    assert max(worst.values()) == 0.0
+    assert {"state", "state_raw", "actions", "actions_raw"} <= set(worst), sorted(worst)
     assert lossy_steps, "no stored array comes from a lossy key: the one-step rule is untested"
 
 

@@ -27,10 +27,14 @@ def test_layout_constants():
         u.tactile_slot("right", 24)
 
 
-def test_rotvec_matrix_matches_scipy_bitwise():
+def test_rotvec_matrix_matches_scipy_within_float64_rounding():
     rv = np.random.default_rng(0).normal(size=(200, 3))
     rv[:5] *= 1e-6  # small-angle branch
-    np.testing.assert_array_equal(u.rotvec_to_matrix(rv), Rotation.from_rotvec(rv).as_matrix())
+    # Bitwise where numpy's sin/cos are libm's (as scipy's are); numpy's AVX-512 SIMD sin/cos may round the
+    # last bit differently, so a few float64 ulps of the entries' scale (1) are allowed, and printed.
+    ours, theirs = u.rotvec_to_matrix(rv), Rotation.from_rotvec(rv).as_matrix()
+    print(f"max |rotvec_to_matrix - scipy| = {float(np.abs(ours - theirs).max()):.3g}")
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=8 * np.finfo(np.float64).eps)
     back = u.matrix_to_rotvec(u.rotvec_to_matrix(rv))
     np.testing.assert_allclose(back, Rotation.from_matrix(u.rotvec_to_matrix(rv)).as_rotvec(), atol=1e-12)
 

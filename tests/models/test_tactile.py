@@ -77,13 +77,16 @@ def _pieces(m, groups):
 _unified = nnx.jit(lambda m, x: m.unified_proj(x))
 
 
-def test_fourier_scaling_factors_bitwise_ftp1(shared_reference):
+def test_fourier_scaling_factors_within_one_ulp_of_ftp1(shared_reference):
     ref = np.load(shared_reference / "ftp1_fixtures" / "tiny_a" / "outputs.npz")[
         "constants/fourier_scaling_factor_f32"
     ]
     ours = E.fourier_scaling_factors(8, 1e-3, 1.0)
     assert ours.dtype == np.float32
-    np.testing.assert_array_equal(ours, ref)
+    # float32 pow: bitwise FTP-1's where numpy's pow is libm's; numpy's AVX-512 SIMD pow may round the last
+    # bit differently, so one float32 ulp is allowed (and the ulps printed).
+    print("ulps from FTP-1's factors:", np.abs(ours.view(np.int32) - ref.view(np.int32)).tolist())
+    np.testing.assert_array_max_ulp(ours, ref, maxulp=1)
 
 
 def test_fourier_feature_channel_order():

@@ -178,11 +178,12 @@ def test_requests_beyond_max_queue_get_busy_at_once(policy, obs_factory, expecte
 
 def test_idle_connection_is_closed_and_an_active_one_is_not(policy, obs_factory) -> None:
     with (
-        ServerThread(WebsocketPolicyServer(policy, port=0, idle_timeout=0.5)) as running,
+        ServerThread(WebsocketPolicyServer(policy, port=0, idle_timeout=2.0)) as running,
         connect(f"ws://127.0.0.1:{running.port}", compression=None, max_size=None) as ws,
     ):
         unpackb(ws.recv())
-        for seed in range(4):  # requests every 0.2 s: never idle for 0.5 s
+        # requests every 0.2 s: never idle for 2 s, even when a loaded machine stalls a thread for a second
+        for seed in range(4):
             time.sleep(0.2)
             ws.send(packb(obs_factory(seed)))
             assert "actions" in unpackb(ws.recv(timeout=10.0))

@@ -4,11 +4,13 @@ equals an uninterrupted run bit for bit; a failed save stops the run and costs n
 from __future__ import annotations
 
 import errno
+import json
 import os
 import selectors
 import signal
 import subprocess
 import sys
+import threading
 
 import jax
 import numpy as np
@@ -118,20 +120,35 @@ def test_sigkill_at_any_point_then_resume_equals_an_uninterrupted_run(straight, 
         )  # leftovers gone; max_to_keep 2
 
 
-def test_full_disk_stops_the_run_and_keeps_the_previous_checkpoint(straight, tmp_path, monkeypatch):
-    straight_dir, straight_out = straight
+def _fill_the_disk_at_step_4(monkeypatch, gate: threading.Event | None = None) -> None:
+    """Make the write of step 4's data_state fail with ENOSPC (after `gate` is set, when one is given)."""
     real_write = epath.Path.write_text
 
     def no_space(self, *args, **kwargs):  # the disk fills up while step 4's data_state is written
         if f"/4{_checkpoints.TMP_MARKER}" in str(self) and "data_state" in str(self):
+            if gate is not None:
+                assert gate.wait(120.0), "the gate of step 4's failing write was never opened"
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
         return real_write(self, *args, **kwargs)
 
     monkeypatch.setattr(epath.Path, "write_text", no_space)
+
+
+def _logged_steps(run_dir) -> list[int]:
+    return [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+# Steps past the next checkpoint (6), so that training on past it without a checkpoint would show.
+LONGER = {"checkpoint.max_to_keep": "1", "num_train_steps": str(drv.TOTAL_STEPS + 4)}
+
+
+def test_full_disk_stops_the_run_and_keeps_the_previous_checkpoint(straight, tmp_path, monkeypatch):
+    straight_dir, straight_out = straight
+    _fill_the_disk_at_step_4(monkeypatch)
     run_dir = tmp_path / "full"
     keep_one = {"checkpoint.max_to_keep": "1"}
     with pytest.raises(_checkpoints.CheckpointSaveError) as info:
-        _train.main(drv.config(run_dir, **keep_one), data_factory=drv.data_factory())
+        _train.main(drv.config(run_dir, **LONGER), data_factory=drv.data_factory())
     msg = str(info.value)
     assert info.value.errno == errno.ENOSPC
     assert f"saving checkpoint step 4 to {run_dir / 'checkpoints' / '4'} failed: no space left" in msg
@@ -146,9 +163,38 @@ def test_full_disk_stops_the_run_and_keeps_the_previous_checkpoint(straight, tmp
     assert ck.all_steps() == [2]  # with max_to_keep=1 orbax's own retention would have deleted it
     ck.close()
     _, data_state, _ = _restore(run_dir, 2)
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    assert len(lines) <= 5  # stopped at once, not trained on to step 6 without checkpoints
+    logged = _logged_steps(run_dir)
+    # The promise (docs/training.md): the failed save of step 4 is raised at the first step that finds it
+    # finished, and at the latest by the next checkpoint step's save (6), which waits for it. How many of
+    # steps 5 and 6 ran before that depends on how fast the background write fails, so only the bound holds
+    # here; the next test makes the failure late on purpose.
+    print(f"steps logged before the failed save of step 4 stopped the run: {logged}")
+    assert logged[:4] == [1, 2, 3, 4] and logged == list(range(1, len(logged) + 1)), logged
+    assert len(logged) <= 6, f"trained on past the next checkpoint step 6 without a checkpoint: {logged}"
     resumed = _train.main(drv.config(run_dir, resume="true", **keep_one), data_factory=drv.data_factory())
     assert [r["loss"] for r in resumed["records"]] == [r["loss"] for r in straight_out["records"][2:]]
     assert data_state == {"served": 2, "seed": 0}
     _same_state(_restore(run_dir, 6)[0], _restore(straight_dir, 6)[0])
+
+
+def test_a_save_that_fails_late_is_raised_by_the_next_checkpoint_step(tmp_path, monkeypatch):
+    """Step 4's write fails only once step 6's save has begun (so steps 5 and 6 certainly ran): the save of
+    step 6 waits for it and raises its error before writing anything, so no step past 6 trains."""
+    gate = threading.Event()
+    real_save = _checkpoints.Checkpointer.save
+
+    def save(self, state, *args, **kwargs):
+        if int(state.step) == 6:
+            gate.set()  # step 4's background write may fail now; this save waits for it first
+        return real_save(self, state, *args, **kwargs)
+
+    _fill_the_disk_at_step_4(monkeypatch, gate)
+    monkeypatch.setattr(_checkpoints.Checkpointer, "save", save)
+    run_dir = tmp_path / "late"
+    with pytest.raises(
+        _checkpoints.CheckpointSaveError, match=r"saving checkpoint step 4 to .* no space left"
+    ):
+        _train.main(drv.config(run_dir, **LONGER), data_factory=drv.data_factory())
+    assert gate.is_set()
+    assert _logged_steps(run_dir) == [1, 2, 3, 4, 5, 6]
+    assert _checkpoints.committed_steps(run_dir / "checkpoints") == [2]

@@ -32,9 +32,10 @@ def fourier_scaling_factors(
 ) -> np.ndarray:
     """(num_features // 2,) float32 angular frequencies 2*pi/period, periods geometric in [min, max].
 
-    Reproduces FTP-1's float32 arithmetic bit for bit (torch's symmetric float32 ``linspace``, then
-    ``min * (max/min) ** fraction``, ``1/period * 2 * pi``): a 1-ulp change moves the phase of the
-    highest band (~6283 x) by ~4e-4 |x|.
+    Reproduces FTP-1's float32 arithmetic (torch's symmetric float32 ``linspace``, then
+    ``min * (max/min) ** fraction``, ``1/period * 2 * pi``): bit for bit where numpy's float32 pow rounds as
+    libm's does, within one ulp where its SIMD pow does not. A 1-ulp change moves the phase of the highest
+    band (~6283 x) by ~4e-4 |x|.
     """
     if num_features % 2 or num_features <= 0:
         raise ValueError(f"fourier_scaling_factors: num_features must be even and > 0, found {num_features}")
