@@ -18,7 +18,10 @@ Then, for every ``--batch`` (the policy's transformed observation repeated B tim
 timed as separately jitted functions with the same math (``tools/bench.py``, the options of
 ``bench_sample_gpu.py``): prefix + tactile pass, step loop and whole call, each with compile time, median / p90,
 analytic FLOPs and MFU, chunks/s and peak memory; ``--trace DIR`` adds a profiler trace per batch (DIR/b<B>) and
-its per-kernel summary (kernels per call of each piece, per step). ``--unroll`` / ``--no-precompute`` set the
+its per-kernel summary (kernels per call of each piece, per step). Each piece's actions, mapped to robot actions
+as ``infer`` maps its chunk, are compared with ``infer``'s for the same noise (``check``: the largest absolute
+difference over the rows; ``infer_actions_max_abs`` gives the scale), so the pieces timed are the computation
+``infer`` runs. ``--unroll`` / ``--no-precompute`` set the
 sampler options of the policy and of the pieces; ``--command-buffer`` / ``--xla-flags`` set XLA_FLAGS before JAX
 starts. Last line: one JSON object.
 """
@@ -86,12 +89,12 @@ def flop_count(policy, obs: dict) -> dict:
     import jax.numpy as jnp
     from flax import nnx
 
+    from ftp1_jax.tools.bench import sampler_pieces
+
     gd, state = policy.sampler.graphdef, policy.sampler.state
     observation, _ = policy.transform(obs)
     h, d = policy.cfg.action_horizon, policy.cfg.action_dim
-
-    def fill(state, o):
-        return nnx.merge(gd, state).fill_cache(o)
+    fill = sampler_pieces(gd, num_steps=policy.sampler.num_steps)["prefix"]  # the prefix pass timed later
 
     def vel(state, o, cache, cached, x, t):
         return nnx.merge(gd, state).velocity_cached(o, cache, cached, x, t)
@@ -101,7 +104,7 @@ def flop_count(policy, obs: dict) -> dict:
         cost = cost[0] if isinstance(cost, list | tuple) else cost
         return float((cost or {}).get("flops", float("nan")))
 
-    fill_c = jax.jit(fill).lower(state, observation).compile()
+    fill_c = fill.lower(state, observation).compile()
     cache, cached = jax.eval_shape(fill, state, observation)
     x = jax.ShapeDtypeStruct((1, h, d), jnp.float32)
     t = jax.ShapeDtypeStruct((1,), jnp.float32)
@@ -111,13 +114,19 @@ def flop_count(policy, obs: dict) -> dict:
 
     # XLA's cost analysis counts a scanned layer stack's loop body once, so these undercount by about the
     # depth; the analytic count (tools/flops.py) is the one to divide by.
-    analytic = model_flops(policy.cfg, batch=1, image_pads=2).sampling(policy.num_steps)
+    analytic = model_flops(policy.cfg, batch=1, image_pads=2).sampling(policy.sampler.num_steps)
     return {
         "xla_prefix_tactile_gflop": f_fill / 1e9,
         "xla_action_step_gflop": f_step / 1e9,
-        "xla_total_gflop": (f_fill + policy.num_steps * f_step) / 1e9,
+        "xla_total_gflop": (f_fill + policy.sampler.num_steps * f_step) / 1e9,
         "analytic_total_gflop": analytic / 1e9,
     }
+
+
+def max_abs_from(policy, actions: np.ndarray, unified_state: np.ndarray, want: np.ndarray) -> float:
+    """Largest |robot action - want| over the rows of normalised unified ``actions`` [B, AH, AD], each mapped
+    to robot actions as ``Policy.infer`` maps its chunk (``want`` [AH, A]: ``infer``'s with the same noise)."""
+    return max(float(np.max(np.abs(policy.robot_actions(row, unified_state) - want))) for row in actions)
 
 
 def _gib(n: int | None) -> float | None:
@@ -193,10 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     res["mfu"] = mfu(analytic, res["infer"]["median_ms"] / 1e3)  # of the whole infer call
     if not a.no_flops:
         res |= flop_count(policy, obs)
-    observation, _ = policy.transform(obs)
+    observation, unified_state = policy.transform(obs)
     noise = np.asarray(
         jax.random.normal(jax.random.key(1), (1, cfg.action_horizon, cfg.action_dim)), np.float32
     )
+    want = policy.infer(obs, noise=noise)["actions"]  # (H, A): what the timed pieces must reproduce
+    res["infer_actions_max_abs"] = float(np.max(np.abs(want)))
     r = res["infer"]
     print(
         f"{res['arch']} bf16 on {res['device']}: {n_params / 1e9:.2f} B params ({res['param_gib']:.2f} GiB); "
@@ -216,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         policy.sampler.state,
         lambda b: (tile_batch(observation, b), tile_batch(noise, b)),
         a,
+        check=lambda actions: max_abs_from(policy, actions, unified_state, want),
     )
     print(json.dumps(res))
     return 0

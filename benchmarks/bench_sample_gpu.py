@@ -169,8 +169,9 @@ def add_sampler_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trace-calls", type=int, default=3)
 
 
-def sampler_report(graphdef, state, make_inputs, args) -> list[dict]:
-    """``tools.bench.time_sampler`` for every ``--batch``; make_inputs(batch) -> (obs, noise)."""
+def sampler_report(graphdef, state, make_inputs, args, check=None) -> list[dict]:
+    """``tools.bench.time_sampler`` for every ``--batch``; make_inputs(batch) -> (obs, noise); ``check`` is passed
+    on (actions [B, AH, AD] -> float, reported as ``check``)."""
     import pathlib
 
     from ftp1_jax.tools.bench import time_sampler
@@ -190,6 +191,7 @@ def sampler_report(graphdef, state, make_inputs, args) -> list[dict]:
             warmup=args.warmup,
             trace_dir=None if args.trace is None else pathlib.Path(args.trace) / f"b{b}",
             trace_calls=args.trace_calls,
+            check=check,
         )
         p, st, sa = res["prefix"], res["steps"], res["sample"]
         line = (

@@ -76,6 +76,7 @@ def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_p
 
 @pytest.mark.slow
 def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(single_device_xla_flags):
+    """The benchmark's default path (the FLOP count included), and the pieces it times compute infer's actions."""
     out, _ = run_benchmark(
         single_device_xla_flags,
         "bench_infer_gpu.py",
@@ -85,17 +86,35 @@ def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(single_device_xl
         "3",
         "--warmup",
         "1",
-        "--no-flops",
         "--unroll",
         "2",
     )
     assert out["finite"] is True and out["num_compiled"] == 1 and out["calls"] == 20
-    assert out["unroll"] == 2 and out["precompute"] is True
-    assert out["infer"]["median_ms"] >= out["model_median_ms"] > 0
+    assert out["unroll"] == 2 and out["precompute"] is True and out["num_steps"] == 10
+    assert out["infer"]["median_ms"] >= out["model_median_ms"] > 0  # per call, infer's time holds the model's
     assert 0 < out["mfu"] < 1e-2  # a toy model on a CPU
     (res,) = out["sampler"]
     _check_sampler_result(res, batch=1)
     assert res["unroll"] == 2
+    # The FLOP count (the path that used to fail: Policy has no num_steps): XLA's pieces add up, and the
+    # analytic count is the one the sampler's MFU divides by.
+    assert out["xla_prefix_tactile_gflop"] > 0 and out["xla_action_step_gflop"] > 0
+    assert out["xla_total_gflop"] == pytest.approx(
+        out["xla_prefix_tactile_gflop"] + 10 * out["xla_action_step_gflop"]
+    )
+    assert out["analytic_total_gflop"] * 1e9 == pytest.approx(res["sample"]["analytic_flops"])
+    assert out["mfu"] == pytest.approx(
+        res["sample"]["analytic_flops"] / (out["infer"]["median_ms"] / 1e3) / 989e12
+    )
+    # The compiled step loop (after the prefix pass) and the whole call give Policy.infer's actions for the
+    # same noise: the same math in bfloat16, so within bfloat16 rounding of the actions' scale (0 on this CPU).
+    scale = max(1.0, out["infer_actions_max_abs"])
+    print(
+        "infer's |actions| max:", out["infer_actions_max_abs"], "pieces' max |diff| from infer:", res["check"]
+    )
+    assert out["infer_actions_max_abs"] > 0.1  # real actions compared, not zeros
+    assert set(res["check"]) == {"steps", "sample"}
+    assert max(res["check"].values()) <= 1e-2 * scale, res["check"]
 
 
 @pytest.mark.slow

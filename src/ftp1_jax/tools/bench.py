@@ -124,6 +124,7 @@ def time_sampler(
     image_pads: int = 2,
     trace_dir: str | pathlib.Path | None = None,
     trace_calls: int = 3,
+    check: Callable[[np.ndarray], float] | None = None,
 ) -> dict[str, Any]:
     """Time the sampler's pieces (``sampler_pieces``) at the batch of ``obs`` / ``noise`` [B, AH, AD].
 
@@ -131,7 +132,9 @@ def time_sampler(
     (``tools/flops.py``, ``image_pads`` tactile image areas) and MFU; plus ``chunks_per_s`` (B / sample median),
     ``step_ms`` (steps median / num_steps), ``peak_memory_gib``. With ``trace_dir``: ``trace_calls`` more calls of
     each piece under ``jax.profiler.trace`` (annotated ``bench:<piece>``) and ``kernels``, the trace's per-kernel
-    summary, with ``kernels_per_step`` / ``kernel_ms_per_step`` of the step loop.
+    summary, with ``kernels_per_step`` / ``kernel_ms_per_step`` of the step loop. With ``check``: ``check`` maps
+    the actions [B, AH, AD] (numpy) of the compiled step loop (after the compiled prefix pass) and of the compiled
+    whole call to a float each (say their distance from a reference), returned as ``check`` {steps, sample}.
     """
     model_cfg = nnx.merge(graphdef, state).cfg
     b = int(np.shape(noise)[0])
@@ -152,6 +155,11 @@ def time_sampler(
         "sample": (sample_c, (state, obs, noise), sample_s),
     }
     out: dict[str, Any] = {"batch": b, "num_steps": num_steps, "unroll": unroll, "precompute": precompute}
+    if check is not None:  # the very executables timed below
+        out["check"] = {
+            "steps": float(check(np.asarray(steps_c(state, obs, kv_cache, layout, noise)))),
+            "sample": float(check(np.asarray(sample_c(state, obs, noise)))),
+        }
     for name, (fn, args, compile_s) in calls.items():
         stats = latency_stats(time_calls(fn, args, iters=iters, warmup=warmup))
         out[name] = {
