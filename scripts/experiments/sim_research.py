@@ -35,6 +35,7 @@ import json
 import logging
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import tarfile
@@ -212,6 +213,12 @@ def run_steps(run: Run, overrides: dict[str, str] | None = None) -> int:
     return get_config(run.config, overrides or {}).num_train_steps
 
 
+def is_done(results: pathlib.Path, run_id: str) -> bool:
+    """A run is done when its JSON is there and complete (a run stopped at a train deadline is redone)."""
+    path = results / f"{run_id}.json"
+    return path.exists() and json.loads(path.read_text()).get("complete", True)
+
+
 def plan(study: Study, results: pathlib.Path, patterns: list[str]) -> list[dict]:
     """One row per selected run/baseline: done or not, and the estimated device minutes of a sequential run."""
     measured = [json.loads(p.read_text()) for p in sorted(results.glob("*.json"))]
@@ -219,8 +226,8 @@ def plan(study: Study, results: pathlib.Path, patterns: list[str]) -> list[dict]
     est = estimate_minutes(study, ids, measured)
     rows = []
     for i in ids:
-        done = (results / f"{i}.json").exists()
-        row = {"id": i, "done": done}
+        done = is_done(results, i)
+        row = {"id": i, "done": done, "partial": (results / f"{i}.json").exists() and not done}
         if i in study.runs:
             r = study.runs[i]
             row.update(config=r.config, dataset=r.dataset, init=r.init or "-", minutes=est.get(i))
@@ -357,10 +364,21 @@ def job_train(a: dict) -> dict:
         json.dumps(config_to_dict(cfg), sort_keys=True, default=str).encode()
     ).hexdigest()
     t0 = time.time()
-    result = train.main(cfg)
+    stopped = _train_until_signalled(lambda: train.main(cfg))
     train_s = time.time() - t0
-    records = result["records"]
-    export = pathlib.Path(result["run_dir"]) / "export"
+    run_dir = pathlib.Path(cfg.run_dir)
+    if stopped is not None:
+        records = stopped["records"]
+        export, steps = pathlib.Path(stopped["run_dir"]) / "export", stopped["final_step"]
+    else:  # ended at the train deadline: evaluate the newest committed checkpoint (its EMA weights)
+        from ftp1_jax.training.checkpoints import committed_steps
+
+        done_steps = committed_steps(run_dir / "checkpoints")
+        if not done_steps:
+            raise SystemExit(f"{a['id']}: stopped at the train deadline before its first checkpoint")
+        steps = max(done_steps)
+        export = run_dir
+        records = _metrics_records(run_dir / "metrics.jsonl")
     out = {
         "id": a["id"],
         "run": a["name"],
@@ -369,7 +387,9 @@ def job_train(a: dict) -> dict:
         "seed": a["seed"],
         "dataset": a["dataset"],
         "init": a.get("init", ""),
-        "steps": result["final_step"],
+        "steps": steps,
+        "planned_steps": cfg.num_train_steps,
+        "complete": steps == cfg.num_train_steps,
         "batch_size": cfg.batch_size,
         "loss_first": records[0]["loss"] if records else None,
         "loss_final": records[-1]["loss"] if records else None,
@@ -379,7 +399,7 @@ def job_train(a: dict) -> dict:
         "concurrent_jobs": a["jobs"],
         "commit": a["commit"],
     }
-    if a.get("pack_to"):
+    if a.get("pack_to") and out["complete"]:
         pack = pathlib.Path(a["pack_to"])
         pack.parent.mkdir(parents=True, exist_ok=True)
         with tarfile.open(pack.with_suffix(".tmp"), "w") as tar:
@@ -396,6 +416,37 @@ def job_train(a: dict) -> dict:
         )
     out["wall_seconds"] = round(time.time() - t_start, 1)
     return out
+
+
+class TrainDeadline(Exception):
+    """Raised in a train job by SIGUSR1: the driver's train deadline has come."""
+
+
+def _train_until_signalled(train_fn):
+    """Run ``train_fn()``; SIGUSR1 during it stops the training (returns None) instead of killing the job, so the
+    job can still evaluate its newest checkpoint. Returns train_fn's result otherwise."""
+    import signal
+
+    def handler(signum, frame):
+        raise TrainDeadline
+
+    previous = signal.signal(signal.SIGUSR1, handler)
+    try:
+        return train_fn()
+    except TrainDeadline:
+        log.warning("train deadline: training stopped; evaluating the newest checkpoint")
+        return None
+    finally:
+        signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a late signal during evaluation is ignored
+        del previous
+
+
+def _metrics_records(path: pathlib.Path) -> list[dict]:
+    """The interval records (with a loss) of a run's metrics.jsonl."""
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in rows if "loss" in r and "step" in r]
 
 
 def job_baseline(a: dict) -> dict:
@@ -565,7 +616,7 @@ def build_jobs(study: Study, ids: list[str], a: argparse.Namespace) -> list[Job]
         return key
 
     for i in ids:
-        if (results / f"{i}.json").exists():
+        if is_done(results, i):
             continue
         if i in study.baselines:
             b = study.baselines[i]
@@ -603,6 +654,8 @@ def schedule(jobs: list[Job], a: argparse.Namespace) -> dict:
     """Run ``jobs`` respecting dependencies, at most ``a.jobs`` at once, within ``a.budget_s``. Returns a summary."""
     t0 = time.time()
     deadline = t0 + a.budget_s if a.budget_s else float("inf")
+    train_deadline = deadline - a.eval_reserve_s  # running trainings are told to stop and evaluate
+    told: set[str] = set()
     by_key = {j.key: j for j in jobs}
     logs = a.work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -627,6 +680,12 @@ def schedule(jobs: list[Job], a: argparse.Namespace) -> dict:
         waiting = [j for j in jobs if j.status == "waiting"]
         if not running and not waiting:
             break
+        if now > train_deadline:
+            for j in running:
+                if j.kind == "train" and j.key not in told:
+                    j.proc.send_signal(signal.SIGUSR1)
+                    told.add(j.key)
+                    log.warning("%s told to stop training at the train deadline", j.key)
         if now > deadline:
             for j in running:
                 j.proc.kill()
@@ -644,7 +703,7 @@ def schedule(jobs: list[Job], a: argparse.Namespace) -> dict:
                     tar.extractall(j.args["to"], filter="data")
                 j.status, j.started, j.ended = "done", now, now
                 continue
-            if slots <= 0:
+            if slots <= 0 or (j.kind == "train" and now > train_deadline):
                 continue
             spec = a.work / "jobs" / f"{j.key.replace(':', '_').replace('/', '_')}.spec.json"
             spec.write_text(json.dumps(j.args, default=str))
@@ -688,6 +747,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=8, help="processes at once (they share the accelerator)")
     p.add_argument("--budget-s", type=float, default=0.0, help="stop at this many seconds (0: no limit)")
     p.add_argument(
+        "--eval-reserve-s",
+        type=float,
+        default=150.0,
+        help="seconds before --budget-s at which running trainings stop and evaluate their newest checkpoint",
+    )
+    p.add_argument(
         "--backend", default="mujoco", choices=["auto", "mujoco", "mjx"], help="sim physics backend"
     )
     p.add_argument("--gen-batch", type=int, default=50, help="environments per generation batch")
@@ -724,7 +789,8 @@ def main(argv: list[str] | None = None) -> int:
                 if "config" in r
                 else ""
             )
-            print(f"{'done' if r['done'] else 'todo':4s}  {r['id']:34s} {extra} {mins}")
+            state = "done" if r["done"] else "part" if r["partial"] else "todo"
+            print(f"{state:4s}  {r['id']:34s} {extra} {mins}")
         todo = [r for r in rows if not r["done"]]
         known = [r["minutes"] for r in todo if r.get("minutes") is not None]
         print(
