@@ -186,12 +186,13 @@ def load_checkpoint_policy(checkpoint_dir: str | pathlib.Path, task: str, sensor
 
 
 def check_policy_compatible(policy, sensors: tuple[str, ...], where: str) -> None:
-    """Raise ValueError if the policy's declared action dim or tactile sensors do not fit the sim."""
+    """Raise ValueError if the policy's declared action dim or tactile sensors do not fit the sim. A policy that
+    declares no tactile sensor at all (a pi05 model) takes no touch and fits any sensor set."""
     dim = getattr(policy, "action_dim", None)
     if dim is not None and int(dim) != unified.ACTION_DIM:
         raise ValueError(f"{where}: policy action dim is {dim}, the sim needs {unified.ACTION_DIM}")
     known = getattr(policy, "tactile_sensors", None)
-    if known is not None:
+    if known:
         missing = [s for s in sensors if s not in set(known)]
         if missing:
             raise ValueError(

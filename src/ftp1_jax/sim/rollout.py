@@ -12,7 +12,8 @@ of one environment holds
   under load a position-controlled finger stops at the object while its command is millimetres tighter (that
   gap is the grip force), so a policy trained on measured openings would command a grasp with no force;
 - ``tactile/<key>`` (N, *shape), ``tactile_area/<key>`` (N,) int32, ``tactile_sensor/<key>``,
-  ``tactile_type/<key>`` for each configured sensor, keys ``right_tactile_<group>`` as the loader names them;
+  ``tactile_type/<key>`` for each configured sensor, keys ``right_tactile_<group>`` as the loader names them
+  (none for a policy whose ``tactile_sensors`` is empty: a model without touch);
 - ``prompt``: the task instruction; ``env_index``, ``privileged`` (true state, for scripted experts only).
 
 Action execution (world frame; the gripper has a fixed orientation equal to the world's, so the FTP-1
@@ -226,6 +227,9 @@ def run_batch(
     accs = [dict() for _ in range(b)]
     rec: list[dict[str, list]] = [dict() for _ in range(b)]
     groups = {n: f"right_tactile_{GROUP_NAMES[n]}" for n in cfg.sensors}
+    # A policy that declares no tactile sensor (a pi05 model) takes no touch: its observations carry none.
+    declared = getattr(policy, "tactile_sensors", None)
+    observed = () if declared is not None and len(declared) == 0 else cfg.sensors
 
     for t in range(horizon):
         priv_np = jax.tree_util.tree_map(np.asarray, priv)
@@ -243,7 +247,7 @@ def run_batch(
                 policy,
                 [
                     _observation(
-                        states[i], eps[i], i, _np_priv(priv_np, i), cams, sens_np, cfg.sensors, groups
+                        states[i], eps[i], i, _np_priv(priv_np, i), cams, sens_np, observed, groups
                     )
                     for i in asking
                 ],
