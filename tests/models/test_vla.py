@@ -265,3 +265,35 @@ def test_fused_attention_path_equals_einsum():
     np.testing.assert_allclose(b, a, atol=1e-5)
     with pytest.raises(ValueError, match="attention_impl"):
         model_from_params(cfg.replace(attention_impl="flash"), params)
+
+
+def test_adarms_state_input_gives_pi05_the_ftp1_state_encoder():
+    """pi05 with adarms_state_input (the sim's pi05 arm): the Fourier state encoder conditions the action expert,
+    so the velocity depends on the state, and the cached path still equals the full forward."""
+    base = get_model_config("pi05_debug")
+    cfg = dataclasses.replace(base, adarms_state_input=True, discrete_state_input=False)
+    assert cfg.proprio_in_adarms and not base.proprio_in_adarms and not cfg.use_discrete_state
+    model = random_model(cfg, seed=1)
+    assert hasattr(model, "state_encoder") and not hasattr(random_model(base, seed=1), "state_encoder")
+    obs = _obs(cfg)
+    moved = dataclasses.replace(obs, state=obs.state + 1.0)
+    x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
+    t = jnp.array([0.3, 0.8])
+
+    @jax.jit
+    def velocities(obs, moved):
+        cache, cached = model.fill_cache(obs)
+        return (
+            model.velocity_full(obs, x_t, t),
+            model.velocity_cached(obs, cache, cached, x_t, t),
+            model.velocity_full(moved, x_t, t),
+        )
+
+    full, cached, other = velocities(obs, moved)
+    np.testing.assert_allclose(cached, full, atol=2e-5)
+    assert float(jnp.abs(other - full).max()) > 1e-4  # the state reaches the actions
+
+
+def test_adarms_state_input_is_refused_for_pi0():
+    with pytest.raises(ValueError, match="pi0 variant has no adaRMS"):
+        dataclasses.replace(get_model_config("pi0_debug"), adarms_state_input=True)
