@@ -25,7 +25,7 @@ REPORT = REPO / "scripts" / "experiments" / "sim_report.py"
 STUDY = """
 [common]
 image_size = 16
-tactile_size = 16
+tactile_size = 32
 eval_seed = 1_000_000
 eval_episodes = 2
 eval_batch = 2
@@ -64,8 +64,6 @@ SETTINGS = [
     "--set=schedule.warmup_steps=1",
     "--set=model.image_size=16",
     "--set=data.image_size=[16,16]",
-    "--set=data.tactile_image_size=[16,16]",
-    "--set=model.tactile_sensors=[{sensor='SimGelSight',type='image',shape=[16,16,3]},{sensor='SimWristFT',type='state',shape=[6]}]",
     "--gen-batch=1",
     "--jobs=2",
 ]
