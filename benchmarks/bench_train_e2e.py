@@ -15,7 +15,7 @@ dataset-config JSON pointing at it and norm stats computed from it. The model: `
 cameras and sensors (``--tiny``: the toy ``ftp1_toy`` model, a few short episodes, on CPU).
 
 The run is ``train.main(config)`` with a data factory that wraps the real iterator
-(``DataConfig.make_train_iterator`` + the prompt tokenizer) and times it:
+(``data.loader.make_train_iterator`` + the prompt tokenizer) and times it:
 
 1. loader alone: ``--loader-batches`` batches pulled before training starts (wall, process CPU time);
 2. end to end: ``--warmup-steps`` steps (the first compiles), then ``--steps`` timed steps on fresh batches;
@@ -246,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
 
+    from ftp1_jax.data.loader import make_train_iterator
     from ftp1_jax.models import batch as model_batch
     from ftp1_jax.models.layer_stack import REMAT_POLICIES
     from ftp1_jax.tools.bench import latency_stats
@@ -277,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         timing: dict[str, TimingIterator] = {}
 
         def data_factory(layout):
-            inner = model_batch.TokenizingIterator(config.data.make_train_iterator(layout), tokenizer)
+            inner = model_batch.TokenizingIterator(make_train_iterator(config.data, layout), tokenizer)
             timing["it"] = TimingIterator(
                 inner,
                 loader_batches=a.loader_batches,

@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     from ftp1_jax.data.config import DomainConfig
     from ftp1_jax.data.norm_stats import compute_norm_stats
     from ftp1_jax.sim import api as sim_api
+    from ftp1_jax.sim.train_eval import SimEvaluator
     from ftp1_jax.training import train
     from ftp1_jax.training.config import get_config
 
@@ -118,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     # 3. training, with the learning curve
     cfg = dataclasses.replace(cfg, data=data_cfg)
     t_train = time.time()
-    result = train.main(cfg)
+    result = train.main(cfg, evaluator_factory=SimEvaluator if cfg.eval.every > 0 else None)
     records = result["records"]
     train_minutes = (time.time() - t_train) / 60
     print(

@@ -16,6 +16,15 @@ from ftp1_jax.training import config as _config
 from ftp1_jax.training import train as _train
 
 
+def _evaluator_factory(config: _config.TrainConfig):
+    """The simulator's evaluator when ``eval.every > 0`` (the trainer imports no simulator), else None."""
+    if config.eval.every <= 0:
+        return None
+    from ftp1_jax.sim.train_eval import SimEvaluator
+
+    return SimEvaluator
+
+
 def run(argv: list[str]) -> int:
     """Parse `argv` (`--help` prints this text and the config names) and train; returns the exit status."""
     if any(arg in ("-h", "--help") for arg in argv):
@@ -25,7 +34,7 @@ def run(argv: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(asctime)s %(name)s: %(message)s")
     try:
         config = _config.parse_cli(argv)
-        _train.main(config)
+        _train.main(config, evaluator_factory=_evaluator_factory(config))
     except (_config.ConfigError, _train.MissingPathError, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -22,7 +22,7 @@ import re
 import numpy as np
 import pytest
 
-from ftp1_jax.data.config import read_ftp1_dataset_config
+from ftp1_jax.data.mixture import read_ftp1_dataset_config
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
 STEP = 2.0 / 255.0  # one uint8 step of a camera image after x/255*2-1

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from ftp1_jax.data.loader import make_train_iterator
 from ftp1_jax.data.mixture import expand_copies
 from ftp1_jax.data.mixture import ftp1_mix_scales
 from ftp1_jax.data.mixture import load_mixture
@@ -160,7 +161,7 @@ def test_trainer_iterator_stacks_device_batches(toy_config):
     layout = BatchLayout(
         num_devices=2, num_local_devices=2, local_batch_size=2, process_index=0, process_count=1, seed=4
     )
-    it = toy_config.make_train_iterator(layout)
+    it = make_train_iterator(toy_config, layout)
     assert it.domain_names == ["ToyGripper", "ToyBimanualDex_copy0", "ToyBimanualDex_copy1"]
     keys = {"GelSightMini_image_224_224_3", "ATI-Mini45_state_6", "XelaUSkin_matrix_4_4_3"}
     seen_domains = set()
@@ -210,16 +211,16 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
     import jax
 
     from ftp1_jax.embodiment.schema import TactileSensor
-    from ftp1_jax.models.batch import observation_from_batch
     from ftp1_jax.models.config import get_model_config
+    from ftp1_jax.models.observation import observation_from_batch
     from ftp1_jax.training.data_iface import BatchLayout
 
     layout = BatchLayout(
         num_devices=2, num_local_devices=2, local_batch_size=2, process_index=0, process_count=1, seed=4
     )
     dev_config = dataclasses.replace(toy_config, tactile_images_on_device=True)
-    host_it = dataclasses.replace(toy_config, tactile_images_on_device=False).make_train_iterator(layout)
-    dev_it = dev_config.make_train_iterator(layout)
+    host_it = make_train_iterator(dataclasses.replace(toy_config, tactile_images_on_device=False), layout)
+    dev_it = make_train_iterator(dev_config, layout)
     cfg = get_model_config("ftp1_debug").replace(
         tactile_sensors=(
             TactileSensor("GelSightMini", "image", (224, 224, 3)),

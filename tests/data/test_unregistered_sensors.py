@@ -164,8 +164,8 @@ def test_strict_sensors_turns_both_cases_into_errors(dataset, tmp_path):
 def test_training_loader_keeps_every_tokenizer_key_apart(dataset, caplog):
     """The trainer's batches key tactile data by tokenizer key: PaxiniGen3 at (3, 3, 3) and at (10, 10, 3) and the
     unregistered PaXiniGen3 at (3, 3, 3) are three encoders' inputs."""
+    from ftp1_jax.data.loader import StackedBatchIterator
     from ftp1_jax.data.pipeline import make_domain_batch_iterator
-    from ftp1_jax.data.trainer_batch import StackedBatchIterator
 
     root, _, data_cfg = dataset
     cfg = DataConfig(**{**data_cfg.__dict__, "norm_stats_dir": str(root / "assets" / "ftp1" / REPO)})

@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 
 from ftp1_jax.models.batch import ByteTokenizer
-from ftp1_jax.models.batch import batch_loss
 from ftp1_jax.models.batch import numeric_only
-from ftp1_jax.models.batch import observation_from_batch
 from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
+from ftp1_jax.models.observation import observation_from_batch
 
 
 def _batch(cfg, rows=2, seed=0):
@@ -54,7 +53,7 @@ def test_observation_from_batch_and_loss():
     model = random_model(cfg)
     # Without the binary sensor's group the batch still works (that sensor is simply absent).
     partial = {k: v for k, v in raw.items() if "Contact" not in k}
-    loss_fn = jax.jit(lambda b: batch_loss(model, jax.random.key_data(jax.random.key(0)), b))
+    loss_fn = jax.jit(lambda b: model.compute_loss(jax.random.key_data(jax.random.key(0)), b))
     full_loss, partial_loss = float(loss_fn(raw)), float(loss_fn(partial))
     assert np.isfinite(full_loss) and np.isfinite(partial_loss) and full_loss != partial_loss
     with pytest.raises(KeyError, match="camera"):

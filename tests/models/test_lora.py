@@ -10,13 +10,13 @@ from flax import nnx
 from ftp1_jax.models import lora
 from ftp1_jax.models.batch import ByteTokenizer
 from ftp1_jax.models.batch import numeric_only
-from ftp1_jax.models.batch import observation_from_batch
 from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.loading import random_params
+from ftp1_jax.models.observation import observation_from_batch
 from ftp1_jax.shared import params_io
 
 BASE = get_model_config("ftp1_debug")

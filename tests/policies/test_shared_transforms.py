@@ -15,15 +15,16 @@ from ftp1_jax.data import transforms as T
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.generate import write_synthetic_dataset
+from ftp1_jax.data.loader import make_train_iterator
 from ftp1_jax.data.norm_stats import compute_norm_stats
 from ftp1_jax.data.pipeline import make_sources
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.batch import TokenizingIterator
-from ftp1_jax.models.batch import batch_observation
 from ftp1_jax.models.batch import make_tokenizer
 from ftp1_jax.models.batch import numeric_only
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
+from ftp1_jax.models.observation import batch_observation
 from ftp1_jax.policies import transforms as robot_transforms
 from ftp1_jax.policies.checkpoint import resolve_checkpoint
 from ftp1_jax.policies.policy import create_trained_policy
@@ -119,7 +120,7 @@ def test_a_served_frame_gives_the_training_steps_model_inputs(setup):
         num_devices=1, num_local_devices=1, local_batch_size=1, process_index=0, process_count=1, seed=3
     )
     # the trainer's path: the data pipeline's iterator, host tokenisation (train.py), the step's model inputs
-    it = TokenizingIterator(data.make_train_iterator(layout), make_tokenizer(cfg), discrete_state=False)
+    it = TokenizingIterator(make_train_iterator(data, layout), make_tokenizer(cfg), discrete_state=False)
     for _ in range(2):
         batch = next(it)
         index = int(batch["data_index"][0])

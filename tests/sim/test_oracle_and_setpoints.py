@@ -34,6 +34,7 @@ from ftp1_jax.sim import oracle
 from ftp1_jax.sim import rollout
 from ftp1_jax.sim import tactile
 from ftp1_jax.sim import tasks
+from ftp1_jax.sim import train_eval
 
 B = 4
 TASK = "lift_can"
@@ -202,7 +203,7 @@ def trained_run(demos, tmp_path_factory):
     )  # fmt: skip
     compute_norm_stats(data_cfg, tmp_path / "stats")
     cfg = dataclasses.replace(cfg, data=data_cfg, model=_toy_cfg())
-    return train.main(cfg), tmp_path / "run"
+    return train.main(cfg, evaluator_factory=train_eval.SimEvaluator), tmp_path / "run"
 
 
 def test_training_writes_the_learning_curve(trained_run):

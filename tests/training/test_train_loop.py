@@ -313,3 +313,64 @@ def test_batch_layout_errors_name_the_problem():
         _data.check_batch({**good, "x": np.zeros((3, 3))}, layout, 5)
     with pytest.raises(KeyError, match="no 'domain_id'"):
         _data.check_batch({"x": np.zeros((4, 3))}, layout, 5)
+
+
+class _RecordingEvaluator:
+    """An evaluator (``training.eval_iface``) that reads the export it is given and scores it by a parameter sum."""
+
+    def __init__(self, config, domain_names):
+        self.domain_names = list(domain_names)
+        self.seen: list[tuple[int, pathlib.Path, dict]] = []
+
+    def __call__(self, step, export_dir):
+        params, assets = _checkpoints.load_exported_params(export_dir)
+        self.seen.append((step, pathlib.Path(export_dir), params))
+        assert assets["config"]["name"] == "ftp1_toy"
+        return {"toy": {"success_rate": step / 10, "episodes": 1}}
+
+
+def test_evaluator_is_injected_and_gets_the_trainers_export(tmp_path):
+    """The trainer exports the weights to ``eval/<step>``, calls the injected evaluator with that path, logs its
+    results, and deletes the export after; the last evaluation reads exactly the final export's weights."""
+    made = []
+
+    def factory(config, names):
+        made.append(_RecordingEvaluator(config, names))
+        return made[-1]
+
+    cfg = _cfg(tmp_path / "run", num_train_steps="4", **{**SMALL, "eval.every": "3"})
+    out = _train.main(cfg, data_factory=_small_data(cfg.model), evaluator_factory=factory)
+    (ev,) = made
+    assert [s for s, _, _ in ev.seen] == [3, 4]
+    assert [p.name for _, p, _ in ev.seen] == ["3", "4"] and all(
+        p.parent.name == "eval" for _, p, _ in ev.seen
+    )
+    assert not any(p.exists() for _, p, _ in ev.seen)  # eval.keep_exports is false
+    assert out["evals"] == [{"step": 3, "eval": {"toy": {"success_rate": 0.3, "episodes": 1}}},
+                            {"step": 4, "eval": {"toy": {"success_rate": 0.4, "episodes": 1}}}]  # fmt: skip
+    final, _ = _checkpoints.load_exported_params(tmp_path / "run" / "export")
+    last = ev.seen[-1][2]
+    assert jax.tree.structure(final) == jax.tree.structure(last)
+    for a, b in zip(jax.tree.leaves(final), jax.tree.leaves(last)):
+        np.testing.assert_array_equal(a, b)
+    first = ev.seen[0][2]
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(last)))
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [x for x in lines if "eval" in x] == out["evals"]
+
+
+def test_eval_every_without_an_evaluator_stops_at_once(tmp_path):
+    cfg = _cfg(tmp_path / "run", num_train_steps="4", **{**SMALL, "eval.every": "2"})
+    with pytest.raises(ValueError, match=r"eval.every=2 but train.main got no evaluator_factory"):
+        _train.main(cfg, data_factory=_small_data(cfg.model))
+    assert not (tmp_path / "run").exists()
+
+
+def test_evaluator_results_are_checked(tmp_path):
+    cfg = _cfg(tmp_path / "run", num_train_steps="2", **{**SMALL, "eval.every": "2"})
+    with pytest.raises(TypeError, match=r"eval at step 2: task 'toy' has no numeric 'success_rate'"):
+        _train.main(
+            cfg,
+            data_factory=_small_data(cfg.model),
+            evaluator_factory=lambda c, n: lambda step, path: {"toy": {"rate": 1.0}},
+        )

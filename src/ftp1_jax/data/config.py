@@ -147,23 +147,6 @@ class DataConfig:
         d["domains"] = [dataclasses.asdict(x) for x in self.domains]
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
-    def make_train_iterator(self, layout: Any) -> Any:
-        """The trainer's iterator (``ftp1_jax.training.data_iface``): a ``StackedBatchIterator`` whose
-        ``next`` is this process's share of one global step (``layout.num_local_devices`` one-domain blocks of
-        ``layout.local_batch_size`` rows), with ``get_state``/``set_state``, ``domain_names``, ``norm_stats()``."""
-        from ftp1_jax.data.pipeline import make_domain_batch_iterator
-        from ftp1_jax.data.trainer_batch import StackedBatchIterator
-
-        inner = make_domain_batch_iterator(
-            self,
-            batch_size=layout.local_batch_size,
-            seed=layout.seed,
-            process_index=layout.process_index,
-            process_count=layout.process_count,
-            local_devices=layout.num_local_devices,
-        )
-        return StackedBatchIterator(inner)
-
     def sample_spec(self) -> SampleSpec:
         return SampleSpec(
             action_horizon=self.action_horizon,
@@ -180,30 +163,3 @@ class DataConfig:
             tactile_image_size=self.tactile_image_size,
             strict_sensors=self.strict_sensors,
         )
-
-
-def read_ftp1_dataset_config(path: str | pathlib.Path) -> list[DomainConfig]:
-    """Enabled entries of an FTP-1 dataset-config JSON, in file order (paths made absolute)."""
-    path = pathlib.Path(path)
-    payload = json.loads(path.read_text())
-    if "datasets" not in payload:
-        raise ValueError(f"{path}: an FTP-1 dataset config needs a 'datasets' list")
-    default_ratio = float(payload.get("default_use_trajectory_ratio", 1.0))
-    out = []
-    for i, e in enumerate(payload["datasets"]):
-        if not e.get("enabled", True):
-            continue
-        if "path" not in e:
-            raise ValueError(f"{path}: datasets[{i}] has no 'path'")
-        p = pathlib.Path(e["path"])
-        p = p if p.is_absolute() else (path.parent / p)
-        name = e.get("name") or p.name
-        out.append(
-            DomainConfig(
-                name=name,
-                path=str(p),
-                use_trajectory_ratio=float(e.get("use_trajectory_ratio", default_ratio)),
-                norm_stats_domain_name=e.get("norm_stats_domain_name") or name,
-            )
-        )
-    return out

@@ -28,7 +28,6 @@ from typing import Any
 
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
-from ftp1_jax.data.config import read_ftp1_dataset_config
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 from ftp1_jax.shared.configs import config_dir
 
@@ -209,3 +208,30 @@ def resolve_domains(cfg: DataConfig, *, expand: bool = True) -> list[DomainConfi
     else:
         raise ValueError("DataConfig names no domains: set mixture, dataset_config or domains")
     return expand_copies(doms) if expand else doms
+
+
+def read_ftp1_dataset_config(path: str | pathlib.Path) -> list[DomainConfig]:
+    """Enabled entries of an FTP-1 dataset-config JSON, in file order (paths made absolute)."""
+    path = pathlib.Path(path)
+    payload = json.loads(path.read_text())
+    if "datasets" not in payload:
+        raise ValueError(f"{path}: an FTP-1 dataset config needs a 'datasets' list")
+    default_ratio = float(payload.get("default_use_trajectory_ratio", 1.0))
+    out = []
+    for i, e in enumerate(payload["datasets"]):
+        if not e.get("enabled", True):
+            continue
+        if "path" not in e:
+            raise ValueError(f"{path}: datasets[{i}] has no 'path'")
+        p = pathlib.Path(e["path"])
+        p = p if p.is_absolute() else (path.parent / p)
+        name = e.get("name") or p.name
+        out.append(
+            DomainConfig(
+                name=name,
+                path=str(p),
+                use_trajectory_ratio=float(e.get("use_trajectory_ratio", default_ratio)),
+                norm_stats_domain_name=e.get("norm_stats_domain_name") or name,
+            )
+        )
+    return out

@@ -34,7 +34,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import grain
-import numpy as np
 
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
@@ -43,6 +42,7 @@ from ftp1_jax.data.mixture import resolve_domains
 from ftp1_jax.data.normalize import NormStats
 from ftp1_jax.data.normalize import load_domain_stats
 from ftp1_jax.data.source import DomainSource
+from ftp1_jax.data.trainer_batch import collate
 
 log = logging.getLogger("ftp1_jax.data")
 
@@ -63,27 +63,6 @@ def epoch_batches(
             batches.append((d, [tail[k % len(tail)] for k in range(batch_size)]))
     random.Random(seed + epoch).shuffle(batches)
     return batches
-
-
-def collate(samples: Sequence[dict], *, where: str = "") -> dict[str, np.ndarray]:
-    """Stack one-domain samples on a new axis 0 (strings become ``<U`` arrays); key sets must agree."""
-    keys = list(samples[0])
-    for s in samples[1:]:
-        if set(s) != set(keys):
-            diff = sorted(set(s) ^ set(keys))
-            raise DataError(f"samples of one batch have different keys ({diff}); {where}")
-    out: dict[str, np.ndarray] = {}
-    for k in keys:
-        vals = [s[k] for s in samples]
-        if isinstance(vals[0], str):
-            out[k] = np.asarray(vals, dtype=str)
-        else:
-            try:
-                out[k] = np.stack([np.asarray(v) for v in vals])
-            except ValueError as err:
-                shapes = sorted({np.shape(v) for v in vals})
-                raise DataError(f"cannot batch {k!r}: shapes {shapes}; {where}") from err
-    return out
 
 
 def load_stats_for(cfg: DataConfig, domains: Sequence[DomainConfig]) -> dict[str, list[NormStats]]:

@@ -1,4 +1,4 @@
-"""The trainer's batch form: one dict per step with rows [i*B, (i+1)*B) for local device i (one domain each).
+"""The trainer's batch form (no Grain: the policy builds its one example with it too): one dict per step with rows [i*B, (i+1)*B) for local device i (one domain each).
 
 Device batches of different domains have different tactile groups and cameras, so they are merged over a
 **schema** fixed up front (from sample 0 of every entry): tactile arrays are keyed by tokenizer key
@@ -20,13 +20,10 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
 from ftp1_jax.data.errors import DataError
-from ftp1_jax.data.pipeline import DomainBatchIterator
-from ftp1_jax.data.pipeline import collate
 from ftp1_jax.embodiment.schema import TactileSensor
 
 # Passed through as they are, where the device batches have them (the policy's one example has no actions).
@@ -147,6 +144,27 @@ def stack_device_batches(
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
+def collate(samples: Sequence[dict], *, where: str = "") -> dict[str, np.ndarray]:
+    """Stack one-domain samples on a new axis 0 (strings become ``<U`` arrays); key sets must agree."""
+    keys = list(samples[0])
+    for s in samples[1:]:
+        if set(s) != set(keys):
+            diff = sorted(set(s) ^ set(keys))
+            raise DataError(f"samples of one batch have different keys ({diff}); {where}")
+    out: dict[str, np.ndarray] = {}
+    for k in keys:
+        vals = [s[k] for s in samples]
+        if isinstance(vals[0], str):
+            out[k] = np.asarray(vals, dtype=str)
+        else:
+            try:
+                out[k] = np.stack([np.asarray(v) for v in vals])
+            except ValueError as err:
+                shapes = sorted({np.shape(v) for v in vals})
+                raise DataError(f"cannot batch {k!r}: shapes {shapes}; {where}") from err
+    return out
+
+
 def example_batch(
     sample: dict, image_keys: Sequence[str], camera_size: Sequence[int]
 ) -> dict[str, np.ndarray]:
@@ -158,37 +176,3 @@ def example_batch(
             batch[f"images/{key}"] = np.zeros((1, *camera_size, 3), np.uint8)
             batch[f"image_masks/{key}"] = np.zeros((1,), bool)
     return batch
-
-
-class StackedBatchIterator:
-    """The trainer's ``BatchIterator``: ``next`` gives one stacked dict per step (module docstring)."""
-
-    def __init__(self, inner: DomainBatchIterator):
-        self.inner = inner
-        self.tactile, self.cams = build_schema([s[0] for s in inner.sources])
-        self.domain_names = [s.domain.name for s in inner.sources]
-
-    def __iter__(self) -> StackedBatchIterator:
-        return self
-
-    def __next__(self) -> dict[str, np.ndarray]:
-        return stack_device_batches(next(self.inner), self.tactile, self.cams)
-
-    @property
-    def skipped_samples(self) -> int:
-        """Samples the inner iterator left out under ``on_bad_sample="skip"`` (logged by the trainer)."""
-        return self.inner.skipped_samples
-
-    def get_state(self) -> dict[str, Any]:
-        return self.inner.get_state()
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        self.inner.set_state(state)
-
-    def norm_stats(self) -> dict[str, Any]:
-        """{norm_domain: [per-domain stats JSON, shared stats JSON]} (FTP-1 format), for checkpoints/exports."""
-        out: dict[str, Any] = {}
-        for s in self.inner.sources:
-            if s.stats is not None:
-                out.setdefault(s.domain.norm_domain, [x.to_json() for x in s.stats])
-        return out

@@ -181,7 +181,7 @@ class Normalize:
 
     ``images_on_device``: image-type groups stay as they are (uint8) and get ``tactile_affine/<group>``
     (2, C) float32 [scale; offset] and ``tactile_clip/<group>`` float32, so that the jitted step computes
-    ``clip(x * scale + offset, -clip, clip)`` (``models.batch.normalize_tactile_on_device``; equal to the host
+    ``clip(x * scale + offset, -clip, clip)`` (``models.observation.normalize_tactile_on_device``; equal to the host
     normalisation within float32 rounding).
     """
 

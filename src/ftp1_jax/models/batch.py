@@ -1,4 +1,5 @@
-"""From the data pipeline's batch dict to model inputs, and the training loss on it.
+"""Host-side work on the data pipeline's batch dict: the prompt tokenisation and the batch-against-model check
+(the batch -> ``Observation`` functions are ``models/observation.py``'s).
 
 The trainer's batch (``docs/data.md``, "the trainer's form") is a flat dict of arrays with R rows: ``state``
 (R, T, 120), ``actions`` / ``action_mask`` (R, H, 120), ``images/<cam>`` (R, h, w, 3) uint8 + ``image_masks/<cam>``,
@@ -17,72 +18,10 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import ModelConfig
-from ftp1_jax.models.observation import Observation
-from ftp1_jax.models.observation import TactileGroup
-
-
-def observation_from_batch(
-    batch: Mapping[str, Any], cfg: ModelConfig
-) -> tuple[Observation, jax.Array, jax.Array]:
-    """(Observation, actions (R, H, A), action_mask (R, H, A)) from a trainer batch; usable under jit."""
-    for key in ("actions", "action_mask"):
-        if key not in batch:
-            raise KeyError(f"batch lacks {key!r}; keys: {sorted(batch)}")
-    obs = batch_observation(batch, cfg)
-    return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
-
-
-def batch_observation(batch: Mapping[str, Any], cfg: ModelConfig) -> Observation:
-    """The model's ``Observation`` of a trainer batch (R rows; the policy's batch has R = B): cameras, state
-    (R, T, 120), prompt ids (R, L), and per tokenizer key K the tactile values (R, T = 1, N_K, *D) (uint8 image
-    values with ``tactile_affine/<K>`` are normalised here, on the device), areas and presence. Usable under jit;
-    the training step and ``Policy`` both build their model inputs with it."""
-    missing = [f"images/{k}" for k in cfg.image_keys if f"images/{k}" not in batch]
-    if missing:
-        have = sorted(k for k in batch if k.startswith("images/"))
-        raise KeyError(
-            f"batch lacks camera(s) {missing} that the model expects ({cfg.image_keys}); it has {have}"
-        )
-    for key in ("state", "tokenized_prompt", "tokenized_prompt_mask"):
-        if key not in batch:
-            raise KeyError(
-                f"batch lacks {key!r}; keys: {sorted(batch)} (run tokenize_batch on the host first)"
-            )
-    groups = {}
-    for sensor in cfg.tactile_sensors:
-        k = sensor.key
-        if f"tactile/{k}" not in batch:
-            continue
-        values = batch[f"tactile/{k}"]
-        if values.ndim == len(sensor.shape) + 3:  # (R, T, N, *D): history T must be 1
-            if values.shape[1] != 1:
-                raise ValueError(f"tactile/{k}: tactile history T={values.shape[1]} > 1 is not supported")
-            values = values[:, 0]
-        areas = batch[f"tactile_area/{k}"].astype(jnp.int32)
-        if f"tactile_affine/{k}" in batch:
-            values = normalize_tactile_on_device(
-                values, batch[f"tactile_affine/{k}"], batch[f"tactile_clip/{k}"], areas
-            )
-        groups[k] = TactileGroup(
-            k,
-            values.astype(jnp.float32),
-            areas,
-            batch[f"tactile_present/{k}"].astype(bool),
-        )
-    return Observation(
-        images={k: batch[f"images/{k}"] for k in cfg.image_keys},
-        image_masks={k: batch[f"image_masks/{k}"].astype(bool) for k in cfg.image_keys},
-        state=batch["state"].astype(jnp.float32),
-        tokenized_prompt=batch["tokenized_prompt"].astype(jnp.int32),
-        tokenized_prompt_mask=batch["tokenized_prompt_mask"].astype(bool),
-        tactile=groups,
-    )
 
 
 def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:
@@ -147,36 +86,6 @@ def check_batch_fits_model(batch: Mapping[str, Any], cfg: ModelConfig) -> None:
             + "\n  ".join(problems)
             + f"\nmodel encoders: {sorted(model_keys) or 'none'}"
         )
-
-
-def normalize_tactile_on_device(
-    values: jax.Array, affine: jax.Array, clip: jax.Array, areas: jax.Array
-) -> jax.Array:
-    """uint8 image tactile (R, N, H, W, C) -> float32 ``clip(x * scale + offset, -clip, clip)``.
-
-    affine: (R, 2, C) per-row (scale, offset); clip: (R,); areas: (R, N), -1 marks a padded slot, which
-    stays 0 (as on the host). Equal to the loader's host normalisation within float32 rounding (1e-5).
-    """
-    if affine.ndim != 3 or affine.shape[1] != 2 or affine.shape[-1] != values.shape[-1]:
-        raise ValueError(
-            f"tactile_affine: expected (R, 2, C={values.shape[-1]}) for values {values.shape}, "
-            f"found {affine.shape}"
-        )
-    extra = (1,) * (values.ndim - 2)  # N and the per-area dims before C
-    scale = affine[:, 0].reshape(affine.shape[0], *extra, -1)
-    offset = affine[:, 1].reshape(affine.shape[0], *extra, -1)
-    bound = clip.astype(jnp.float32).reshape(-1, *(1,) * (values.ndim - 1))
-    normed = jnp.clip(values.astype(jnp.float32) * scale + offset, -bound, bound)
-    valid = (areas >= 0).reshape(*areas.shape, *(1,) * (values.ndim - 2))
-    return jnp.where(valid, normed, 0.0)
-
-
-def batch_loss(model, rng: jax.Array, batch: Mapping[str, Any]) -> jax.Array:
-    """FTP-1's masked flow-matching loss of one (device) batch. rng: a key or raw uint32[2] key data."""
-    if not jnp.issubdtype(jnp.asarray(rng).dtype, jax.dtypes.prng_key):
-        rng = jax.random.wrap_key_data(jnp.asarray(rng, jnp.uint32))
-    obs, actions, mask = observation_from_batch(batch, model.cfg)
-    return model.masked_loss(rng, obs, actions, mask)
 
 
 class ByteTokenizer:

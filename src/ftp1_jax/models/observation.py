@@ -1,6 +1,23 @@
-"""Model inputs: the ``Observation`` pytree and the on-device preprocessing shared by training and inference."""
+"""Model inputs: the ``Observation`` pytree, built from a trainer batch dict (``batch_observation``, as openpi's
+``Observation.from_dict``), and the on-device preprocessing shared by training and inference.
+
+The trainer's batch (``docs/data.md``, "the trainer's form") is a flat dict of arrays with R rows: ``state``
+(R, T, 120), ``actions`` / ``action_mask`` (R, H, 120), ``images/<cam>`` (R, h, w, 3) uint8 + ``image_masks/<cam>``,
+``tactile/<K>`` (R, T, N_K, *D) + ``tactile_area/<K>`` (R, N_K, -1 = padding) + ``tactile_present/<K>`` (R,) per
+tokenizer key K, and the prompt as ``tokenized_prompt`` / ``tokenized_prompt_mask`` (R, L), which
+``models.batch.tokenize_batch`` adds on the host from the ``prompt`` strings.
+
+Image tactile may arrive as raw uint8 (the loader's ``tactile_images_on_device`` mode, the default for
+training) with ``tactile_affine/<K>`` (R, 2, C) and ``tactile_clip/<K>`` (R,): the normalisation
+``clip(x * scale + offset, -clip, clip)`` then runs here, inside the jitted step, and padded area slots
+stay zero exactly as the host-normalised batch has them.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +26,18 @@ from flax import struct
 from ftp1_jax.models.tactile import TactileGroup  # (key, values [B,N,*shape], areas [B,N], present [B])
 from ftp1_jax.shared import array_typing as at
 
-__all__ = ["Observation", "TactileGroup", "preprocess_images", "resize_with_pad"]
+if TYPE_CHECKING:  # annotations only: config.create builds the VLA, which imports this module
+    from ftp1_jax.models.config import ModelConfig
+
+__all__ = [
+    "Observation",
+    "TactileGroup",
+    "batch_observation",
+    "normalize_tactile_on_device",
+    "observation_from_batch",
+    "preprocess_images",
+    "resize_with_pad",
+]
 
 
 @struct.dataclass
@@ -84,3 +112,83 @@ def preprocess_images(
         mask = obs.image_masks.get(key)
         masks[key] = jnp.ones(img.shape[0], dtype=bool) if mask is None else mask.astype(bool)
     return images, masks
+
+
+def observation_from_batch(
+    batch: Mapping[str, Any], cfg: ModelConfig
+) -> tuple[Observation, jax.Array, jax.Array]:
+    """(Observation, actions (R, H, A), action_mask (R, H, A)) from a trainer batch; usable under jit."""
+    for key in ("actions", "action_mask"):
+        if key not in batch:
+            raise KeyError(f"batch lacks {key!r}; keys: {sorted(batch)}")
+    obs = batch_observation(batch, cfg)
+    return obs, batch["actions"].astype(jnp.float32), batch["action_mask"].astype(jnp.float32)
+
+
+def batch_observation(batch: Mapping[str, Any], cfg: ModelConfig) -> Observation:
+    """The model's ``Observation`` of a trainer batch (R rows; the policy's batch has R = B): cameras, state
+    (R, T, 120), prompt ids (R, L), and per tokenizer key K the tactile values (R, T = 1, N_K, *D) (uint8 image
+    values with ``tactile_affine/<K>`` are normalised here, on the device), areas and presence. Usable under jit;
+    the training step and ``Policy`` both build their model inputs with it."""
+    missing = [f"images/{k}" for k in cfg.image_keys if f"images/{k}" not in batch]
+    if missing:
+        have = sorted(k for k in batch if k.startswith("images/"))
+        raise KeyError(
+            f"batch lacks camera(s) {missing} that the model expects ({cfg.image_keys}); it has {have}"
+        )
+    for key in ("state", "tokenized_prompt", "tokenized_prompt_mask"):
+        if key not in batch:
+            raise KeyError(
+                f"batch lacks {key!r}; keys: {sorted(batch)} (run tokenize_batch on the host first)"
+            )
+    groups = {}
+    for sensor in cfg.tactile_sensors:
+        k = sensor.key
+        if f"tactile/{k}" not in batch:
+            continue
+        values = batch[f"tactile/{k}"]
+        if values.ndim == len(sensor.shape) + 3:  # (R, T, N, *D): history T must be 1
+            if values.shape[1] != 1:
+                raise ValueError(f"tactile/{k}: tactile history T={values.shape[1]} > 1 is not supported")
+            values = values[:, 0]
+        areas = batch[f"tactile_area/{k}"].astype(jnp.int32)
+        if f"tactile_affine/{k}" in batch:
+            values = normalize_tactile_on_device(
+                values, batch[f"tactile_affine/{k}"], batch[f"tactile_clip/{k}"], areas
+            )
+        groups[k] = TactileGroup(
+            k,
+            values.astype(jnp.float32),
+            areas,
+            batch[f"tactile_present/{k}"].astype(bool),
+        )
+    return Observation(
+        images={k: batch[f"images/{k}"] for k in cfg.image_keys},
+        image_masks={k: batch[f"image_masks/{k}"].astype(bool) for k in cfg.image_keys},
+        state=batch["state"].astype(jnp.float32),
+        tokenized_prompt=batch["tokenized_prompt"].astype(jnp.int32),
+        tokenized_prompt_mask=batch["tokenized_prompt_mask"].astype(bool),
+        tactile=groups,
+    )
+
+
+def normalize_tactile_on_device(
+    values: jax.Array, affine: jax.Array, clip: jax.Array, areas: jax.Array
+) -> jax.Array:
+    """uint8 image tactile (R, N, H, W, C) -> float32 ``clip(x * scale + offset, -clip, clip)``.
+
+    affine: (R, 2, C) per-row (scale, offset); clip: (R,); areas: (R, N), -1 marks a padded slot, which
+    stays 0 (as on the host). Equal to the loader's host normalisation within float32 rounding (1e-5).
+    """
+    if affine.ndim != 3 or affine.shape[1] != 2 or affine.shape[-1] != values.shape[-1]:
+        raise ValueError(
+            f"tactile_affine: expected (R, 2, C={values.shape[-1]}) for values {values.shape}, "
+            f"found {affine.shape}"
+        )
+    extra = (1,) * (values.ndim - 2)  # N and the per-area dims before C
+    scale = affine[:, 0].reshape(affine.shape[0], *extra, -1)
+    offset = affine[:, 1].reshape(affine.shape[0], *extra, -1)
+    bound = clip.astype(jnp.float32).reshape(-1, *(1,) * (values.ndim - 1))
+    normed = jnp.clip(values.astype(jnp.float32) * scale + offset, -bound, bound)
+    valid = (areas >= 0).reshape(*areas.shape, *(1,) * (values.ndim - 2))
+    return jnp.where(valid, normed, 0.0)

@@ -11,6 +11,7 @@ Convention (openpi's): t = 1 is noise, t = 0 is data; x_t = t·noise + (1 - t)·
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 from typing import Any
 
 import jax
@@ -19,12 +20,16 @@ import numpy as np
 from flax import nnx
 
 from ftp1_jax.models import attention
+from ftp1_jax.models import ftp1_parts
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
-from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
+from ftp1_jax.models.observation import observation_from_batch
 from ftp1_jax.models.observation import preprocess_images
 from ftp1_jax.shared import array_typing as at
+
+if TYPE_CHECKING:  # annotations only: ModelConfig.create imports this module
+    from ftp1_jax.models.config import ModelConfig
 
 
 @at.typecheck
@@ -94,8 +99,6 @@ class VLA(nnx.Module):
         """Tactile encoders and proprioception (FTP-1 / Tactile-VLA); see ``ftp1_parts.py``."""
         if not self.cfg.has_tactile:
             return
-        from ftp1_jax.models import ftp1_parts
-
         ftp1_parts.init_tactile_parts(self, rngs)
 
     # --- layout ----------------------------------------------------------------------------------------------------
@@ -126,8 +129,6 @@ class VLA(nnx.Module):
             tokens.append(t)
             valid.append(jnp.broadcast_to(masks[key][:, None], t.shape[:2]))
         if self.cfg.variant == "tactile_vla":
-            from ftp1_jax.models import ftp1_parts
-
             t, v = ftp1_parts.tactile_tokens(self, obs)
             tokens.append(t.astype(tokens[0].dtype))
             valid.append(v)
@@ -142,8 +143,6 @@ class VLA(nnx.Module):
         """FTP-1: the 48 MTTS slot tokens, block 1 (None for variants without a tactile expert)."""
         if self.cfg.variant != "ftp1":
             return None
-        from ftp1_jax.models import ftp1_parts
-
         tokens, valid = ftp1_parts.tactile_tokens(self, obs)
         return attention.Segment.create(tokens, valid, np.ones(tokens.shape[1], np.int32))
 
@@ -162,8 +161,6 @@ class VLA(nnx.Module):
             return None
         cond = self.time_embedding(timestep)
         if self.cfg.proprio_in_adarms:
-            from ftp1_jax.models import ftp1_parts
-
             cond = ftp1_parts.proprio_condition(self, obs, cond)
         return cond
 
@@ -184,8 +181,6 @@ class VLA(nnx.Module):
         emb = self.time_embedding(times)  # [S, W]
         cond = jnp.broadcast_to(emb[:, None, :], (times.shape[0], b, emb.shape[-1]))
         if self.cfg.proprio_in_adarms:
-            from ftp1_jax.models import ftp1_parts
-
             cond = ftp1_parts.proprio_condition(self, obs, cond)
         return self.llm.ada_modulation("action", cond)
 
@@ -332,9 +327,10 @@ class VLA(nnx.Module):
         documents the call site.
         """
         del train
-        from ftp1_jax.models.batch import batch_loss
-
-        return batch_loss(self, rng, batch)
+        if not jnp.issubdtype(jnp.asarray(rng).dtype, jax.dtypes.prng_key):
+            rng = jax.random.wrap_key_data(jnp.asarray(rng, jnp.uint32))
+        obs, actions, mask = observation_from_batch(batch, self.cfg)
+        return self.masked_loss(rng, obs, actions, mask)
 
     @at.typecheck
     def masked_loss(

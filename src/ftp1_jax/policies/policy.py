@@ -27,6 +27,7 @@ from ftp1_jax.data.source import to_model_sample
 from ftp1_jax.data.trainer_batch import example_batch
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.models import batch as model_batch
+from ftp1_jax.models import observation as observation_lib
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.policies import robots as robots_lib
@@ -174,7 +175,7 @@ class Policy:
     def transform(self, obs: Mapping[str, Any]) -> tuple[Observation, np.ndarray]:
         """Validated raw observation -> (the model's ``Observation`` (B = 1), current unified state (120,))."""
         batch, unified_state = self._model_batch(flatten_observation(obs))
-        return model_batch.batch_observation(batch, self.cfg), unified_state
+        return observation_lib.batch_observation(batch, self.cfg), unified_state
 
     def robot_actions(self, normed: np.ndarray, unified_state: np.ndarray) -> np.ndarray:
         """Normalised unified chunk (H, 120) -> robot actions (H, A) float32 (``transforms.outputs``)."""

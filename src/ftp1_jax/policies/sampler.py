@@ -1,6 +1,6 @@
 """The policy's compiled sampler: the trainer's batch form -> a normalised unified action chunk.
 
-One ``jax.jit`` of ``batch_observation`` (``models/batch.py``, the training step's own model inputs) followed by
+One ``jax.jit`` of ``batch_observation`` (``models/observation.py``, the training step's own model inputs) followed by
 ``VLA.sample_actions`` (prefix + tactile KV cache filled once, the action expert per Euler step). The model state is
 an argument, not closed over, so the executable embeds no weights; each new input signature (tree structure,
 shapes, dtypes) is lowered and compiled ahead of time once and cached.
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ftp1_jax.models import batch as model_batch
+from ftp1_jax.models import observation
 
 logger = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ class Sampler:
     def _sample(self, state: nnx.State, batch: dict[str, jax.Array], noise: jax.Array) -> jax.Array:
         self.trace_count += 1
         model = nnx.merge(self.graphdef, state)
-        obs = model_batch.batch_observation(batch, self.cfg)
+        obs = observation.batch_observation(batch, self.cfg)
         return model.sample_actions(
             jax.random.key(0),
             obs,

@@ -1,16 +1,17 @@
 """Closed-loop evaluation inside a training run: the learning curve comes from the trainer itself.
 
-``SimEvaluator(config, domain_names, run_dir)`` is built by ``ftp1_jax.training.train.main`` when
-``eval.every > 0``. Each call exports the weights it is given exactly as the end of a run does
-(``<run_dir>/eval/<step>``), loads that export through the serving path (``api.load_checkpoint_policy``) and
-rolls it out batched on the configured seeds, so a curve point measures the policy a user would serve.
+``SimEvaluator(config, domain_names)`` is the evaluator factory (``ftp1_jax.training.eval_iface``) that
+``scripts/train.py`` and ``scripts/quickstart.py`` pass to ``ftp1_jax.training.train.main`` when
+``eval.every > 0``. The trainer exports the weights exactly as the end of a run does (``<run_dir>/eval/<step>``)
+and calls ``evaluator(step, export_dir)``, which loads that export through the serving path
+(``api.load_checkpoint_policy``) and rolls it out batched on the configured seeds, so a curve point measures the
+policy a user would serve.
 """
 
 from __future__ import annotations
 
 import logging
 import pathlib
-import shutil
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -40,9 +41,9 @@ def model_sim_sensors(model_cfg: Any) -> tuple[str, ...]:
 
 
 class SimEvaluator:
-    """Callable ``(step, params_tree, assets) -> {task: summary}`` for the train loop (module docstring)."""
+    """Callable ``(step, export_dir) -> {task: summary}`` for the train loop (module docstring)."""
 
-    def __init__(self, config: Any, domain_names: Sequence[str], run_dir: str | pathlib.Path):
+    def __init__(self, config: Any, domain_names: Sequence[str]):
         ev = config.eval
         self.cfg = ev
         self.tasks = tuple(ev.tasks) or tasks_from_domains(domain_names)
@@ -62,14 +63,13 @@ class SimEvaluator:
                 "eval.sensor is empty and the model has no sim tactile sensor; set eval.sensor "
                 f"(one of {list(tactile.SENSOR_NAMES)})"
             )
-        self.run_dir = pathlib.Path(run_dir)
         self.env = api.make_env(self.sensors, ev.tactile_size, ev.image_size)
 
-    def __call__(self, step: int, params: dict[str, Any], assets: dict[str, Any]) -> dict[str, dict]:
-        from ftp1_jax.training.checkpoints import export_params
-
+    def __call__(self, step: int, export_dir: pathlib.Path) -> dict[str, dict]:
+        """Roll the export at ``export_dir`` out on every task: {task: {success_rate, ci95, successes, episodes,
+        failure_reasons}}."""
         t0 = time.time()
-        path = export_params(self.run_dir / "eval" / str(step), params, assets, step)
+        path = pathlib.Path(export_dir)
         out = {}
         for task in self.tasks:
             policy = api.load_checkpoint_policy(path, task, self.sensors)
@@ -97,7 +97,5 @@ class SimEvaluator:
                 res["episodes"],
                 *res["ci95"],
             )
-        if not self.cfg.keep_exports:
-            shutil.rmtree(path, ignore_errors=True)
         log.info("eval step %d took %.0f s", step, time.time() - t0)
         return out

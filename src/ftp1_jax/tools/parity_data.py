@@ -16,8 +16,8 @@ import pathlib
 
 import numpy as np
 
-from ftp1_jax.data.config import read_ftp1_dataset_config
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.data.mixture import read_ftp1_dataset_config
 from ftp1_jax.data.normalize import load_domain_stats
 from ftp1_jax.data.normalize import normalize
 from ftp1_jax.data.sample import SampleSpec

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import pathlib
 import shutil
@@ -13,6 +14,8 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding
 
+from ftp1_jax.data import loader as _loader
+from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.models import lora as _lora
 from ftp1_jax.shared import params_io
@@ -20,6 +23,7 @@ from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
 from ftp1_jax.training import domain_step as _domain_step
+from ftp1_jax.training import eval_iface as _eval
 from ftp1_jax.training import init as _init
 from ftp1_jax.training import metrics as _metrics
 from ftp1_jax.training import sharding as _sharding
@@ -100,7 +104,10 @@ def _default_model_factory(config: _config.TrainConfig) -> _init.ModelFactory:
 
 
 def _default_data_factory(config: _config.TrainConfig) -> DataFactory:
-    make = _section_method(config, "data", "make_train_iterator", "data_factory")
+    if isinstance(config.data, DataConfig):  # the project's data: its Grain loader
+        make = functools.partial(_loader.make_train_iterator, config.data)
+    else:
+        make = _section_method(config, "data", "make_train_iterator", "data_factory")
     from ftp1_jax.models import batch as model_batch
     from ftp1_jax.models.config import ModelConfig
 
@@ -160,14 +167,36 @@ def _export_tree(spec, state: _state.TrainState) -> dict[str, Any]:
     return _state.join(state.ema, frozen)
 
 
-def _make_evaluator(config: _config.TrainConfig, names, run_dir: pathlib.Path):
-    """The in-training simulator evaluation (``eval.every > 0``), or None."""
+def _require_evaluator(config: _config.TrainConfig, evaluator_factory: Any) -> None:
+    """``eval.every > 0`` needs an evaluator factory: fail before anything heavy runs."""
+    if config.eval.every > 0 and evaluator_factory is None:
+        raise ValueError(
+            f"eval.every={config.eval.every} but train.main got no evaluator_factory; pass one (scripts/train.py "
+            "and scripts/quickstart.py pass ftp1_jax.sim.train_eval.SimEvaluator) or set eval.every=0"
+        )
+
+
+def _make_evaluator(
+    config: _config.TrainConfig, names, evaluator_factory: _eval.EvaluatorFactory | None
+) -> _eval.Evaluator | None:
+    """The in-training evaluation (``eval.every > 0``), built by the factory the caller passed, or None."""
     if config.eval.every <= 0:
         return None
-    from ftp1_jax.sim.train_eval import SimEvaluator
-
+    _require_evaluator(config, evaluator_factory)
     domains = list(names or ()) or [d.name for d in getattr(config.data, "domains", ())]
-    return SimEvaluator(config, domains, run_dir)
+    return evaluator_factory(config, domains)
+
+
+def _evaluate(
+    config: _config.TrainConfig, evaluator: _eval.Evaluator, run_dir: pathlib.Path, step: int, params, assets
+) -> dict[str, dict[str, Any]]:
+    """Export ``params`` to ``<run_dir>/eval/<step>`` (as the final export), run the evaluator on it, and
+    delete the export unless ``eval.keep_exports``; returns the checked results."""
+    path = _checkpoints.export_params(run_dir / "eval" / str(step), params, assets, step)
+    results = _eval.check_results(step, evaluator(step, path))
+    if not config.eval.keep_exports:
+        shutil.rmtree(path, ignore_errors=True)
+    return results
 
 
 def _model_lora(config: _config.TrainConfig) -> _lora.LoRAConfig | None:
@@ -221,14 +250,18 @@ def main(
     model_factory: _init.ModelFactory | None = None,
     data_factory: DataFactory | None = None,
     loss_fn: _domain_step.LossFn = _domain_step.default_loss,
+    evaluator_factory: _eval.EvaluatorFactory | None = None,
 ) -> dict[str, Any]:
     """Train `config`. Returns {"run_dir", "final_step", "records" (the logged interval records), "evals"
     (the in-training simulator evaluations, ``eval.every``)}.
 
     model_factory(rngs) -> NNX model (default `config.model.create`); data_factory(BatchLayout) ->
-    BatchIterator (default `config.data.make_train_iterator`); loss_fn(model, rng, local_batch) -> scalar
-    (default `model.compute_loss(rng, batch, train=True)`)."""
+    BatchIterator (default `data.loader.make_train_iterator(config.data, ·)` for a `DataConfig`, else
+    `config.data.make_train_iterator`); loss_fn(model, rng, local_batch) -> scalar
+    (default `model.compute_loss(rng, batch, train=True)`); evaluator_factory(config, domain_names) ->
+    Evaluator, needed when `eval.every > 0` (`training.eval_iface`)."""
     preflight(config)
+    _require_evaluator(config, evaluator_factory)
     if config.sharding.distributed:
         jax.distributed.initialize()
     model_factory = model_factory or _default_model_factory(config)
@@ -276,7 +309,7 @@ def main(
     )
 
     logger = _metrics.MetricsLogger(run_dir, config.logging, start, total, config_dict)
-    evaluator = _make_evaluator(config, names, run_dir)
+    evaluator = _make_evaluator(config, names, evaluator_factory)
     batch_sharding = NamedSharding(mesh, _sharding.batch_spec())
     step_fn = None
     pending: tuple[int, dict[str, Any]] | None = None
@@ -353,7 +386,8 @@ def main(
                 ckpt.save(state, data_state, assets)
             if evaluator is not None and (done % config.eval.every == 0 or done == total):
                 params, export_assets = _export_contents(config, _export_tree(spec, state), assets)
-                evals.append(logger.log_eval(done, evaluator(done, params, export_assets)))
+                results = _evaluate(config, evaluator, run_dir, done, params, export_assets)
+                evals.append(logger.log_eval(done, results))
         ckpt.wait()
         if config.checkpoint.export_params:
             params, export_assets = _export_contents(config, _export_tree(spec, state), assets)
