@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, t in tasks.TASKS.items():
             print(f"  {name:14s} {t.description}")
         print("sensors:")
-        for name, typ in tactile.SENSOR_TYPES.items():
-            print(f"  {name:14s} {typ}")
+        for name in tactile.SENSOR_NAMES:
+            print(f"  {name:14s} {tactile.sensor_type(name)}")
         print(json.dumps({"tasks": list(tasks.TASK_NAMES), "sensors": list(tactile.SENSOR_NAMES)}))
         return 0
     if not a.task:

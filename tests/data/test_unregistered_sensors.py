@@ -10,7 +10,6 @@ import logging
 import numpy as np
 import pytest
 
-from ftp1_jax.data import sensors as sensor_registry
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
@@ -18,6 +17,7 @@ from ftp1_jax.data.generate import synthetic_episode
 from ftp1_jax.data.norm_stats import compute_norm_stats
 from ftp1_jax.data.sample import reset_sensor_warnings
 from ftp1_jax.data.zarr_io import ZarrEpisodeWriter
+from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.tools import parity
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from ftp1_jax.data import sensors as registry
 from ftp1_jax.embodiment import schema
+from ftp1_jax.embodiment import sensors as registry
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import get_model_config

@@ -115,7 +115,7 @@ def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_e
 def _toy_cfg():
     """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five)."""
     sensors = tuple(
-        TactileSensor(n, tactile.SENSOR_TYPES[n], tuple(s))
+        TactileSensor(n, tactile.sensor_type(n), tuple(s))
         for n, s in (
             ("SimGelSight", (224, 224, 3)),
             ("SimOptical2", (224, 224, 3)),

@@ -141,7 +141,7 @@ def test_generate_writes_ftp1_contract(sim, tmp_path):
         assert r.shape(f"right_tactile_data_{g}")[1:] == (n, *shape)
         assert r.read(f"right_tactile_area_{g}", 1, 0).tolist() == list(tactile.sensor_areas(name))
         assert str(r.read(f"right_tactile_sensor_{g}", 1, 0)) == name
-        assert str(r.read(f"right_tactile_type_{g}", 1, 0)) == tactile.SENSOR_TYPES[name]
+        assert str(r.read(f"right_tactile_type_{g}", 1, 0)) == tactile.sensor_type(name)
 
 
 def test_cli_list_and_bad_input(capsys):
@@ -214,6 +214,29 @@ def test_generated_episode_reads_through_the_data_pipeline(sim, tmp_path):
     assert s.tactile["right_tactile_gelsight"].shape[-3:] == (224, 224, 3)
     np.testing.assert_array_equal(s.tactile_function_area["right_tactile_wristft"], [15])
     assert s.prompt == "pull the key out of the slot."
+
+
+def test_the_projects_own_sim_data_loads_without_a_sensor_warning(sim, tmp_path, caplog):
+    """The quickstart's form: gel pads rendered at 16 px and delivered at 16 px (data.tactile_image_size), and
+    at FTP-1's 224; the registry (configs/sensors/Sim*.json) agrees with both, so the loader warns about nothing.
+    A wrong channel count still warns."""
+    import logging
+
+    from ftp1_jax.data.sample import SampleSpec
+    from ftp1_jax.data.sample import build_raw_sample
+    from ftp1_jax.data.sample import reset_sensor_warnings
+    from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+
+    api.generate("lift_can", SENSORS, episodes=1, out_dir=tmp_path, seed=0, batch_size=B, sim=sim)
+    r = ZarrEpisodeReader(tmp_path / "lift_can.zarr")
+    reset_sensor_warnings()
+    with caplog.at_level(logging.WARNING, logger="ftp1_jax.data"):
+        for size in ((16, 16), (224, 224)):
+            spec = SampleSpec(action_horizon=8, image_size=(32, 32), tactile_image_size=size)
+            s = build_raw_sample(r, 0, 5, spec, domain_name="Sim_lift_can")
+            assert s.tactile["right_tactile_gelsight"].shape[-3:] == (*size, 3)
+            assert s.tactile["right_tactile_taxel12x32"].shape[-2:] == (12, 32)
+    assert [m.getMessage() for m in caplog.records if m.name.startswith("ftp1_jax")] == []
 
 
 def test_cameras_retrace_for_a_new_batch_size(sim):

@@ -75,10 +75,10 @@ def test_sensor_outputs_shapes_dtypes_and_contact_signal():
         out = render_sensor(name, heights, forces, ft, 32, no_noise, key)
         n, shape = tactile.sensor_shape(name, 32)
         assert out.shape == (n, *shape), name
-        assert out.dtype == (jnp.uint8 if tactile.SENSOR_TYPES[name] == "image" else jnp.float32)
+        assert out.dtype == (jnp.uint8 if tactile.sensor_type(name) == "image" else jnp.float32)
         if name != "SimWristFT":
             diff = np.abs(np.asarray(out[0], np.float32) - np.asarray(out[1], np.float32)).mean()
-            assert diff > 1.0 if tactile.SENSOR_TYPES[name] == "image" else diff > 0.01, name
+            assert diff > 1.0 if tactile.sensor_type(name) == "image" else diff > 0.01, name
     np.testing.assert_allclose(
         render_sensor("SimWristFT", heights, forces, ft, 32, no_noise, key)[0], np.arange(6.0)
     )

@@ -1,9 +1,10 @@
 """FTP-1 data pipeline: the zarr contract, samples, normalisation, mixtures and the Grain input pipeline.
 
 Modules (one job each): ``zarr_io`` (reader/writer of the on-disk contract), ``codecs`` (numcodecs /
-imagecodecs registration), ``sensors`` (tactile sensor registry from ``configs/sensors/``), ``resize``
-(OpenCV-exact bilinear), ``sample`` (one FTP-1 sample from an episode), ``normalize`` (FTP-1 stats files and
-pure normalize/unnormalize), ``norm_stats`` (streamed stats), ``config`` (``DataConfig``), ``mixture``
-(``configs/data/`` mixtures, sampling scales), ``source`` (one domain as a Grain source), ``pipeline``
-(one-domain device batches, resumable), ``generate`` (synthetic datasets). See ``docs/data.md``.
+imagecodecs registration), ``resize`` (OpenCV-exact bilinear), ``sample`` (one FTP-1 sample from an episode),
+``normalize`` (FTP-1 stats files and pure normalize/unnormalize), ``norm_stats`` (streamed stats), ``config``
+(``DataConfig``), ``mixture`` (``configs/data/`` mixtures, sampling scales, FTP-1 dataset configs), ``source``
+(one domain as a random-access source), ``pipeline`` (one-domain device batches, Grain, resumable),
+``trainer_batch`` (the trainer's batch form, no Grain), ``loader`` (the trainer's iterator), ``generate``
+(synthetic datasets). The tactile sensor registry is ``ftp1_jax.embodiment.sensors``. See ``docs/data.md``.
 """

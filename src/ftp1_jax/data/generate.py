@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from ftp1_jax.data.sensors import get_sensor
 from ftp1_jax.data.zarr_io import ZarrEpisodeWriter
+from ftp1_jax.embodiment.sensors import get_sensor
 
 INSPIRE_SLOTS = (22, 17, 12, 7, 2, 1)
 

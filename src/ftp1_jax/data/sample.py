@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 
-from ftp1_jax.data import sensors as sensor_registry
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
 from ftp1_jax.data.transforms import Group
@@ -39,6 +38,7 @@ from ftp1_jax.data.transforms import group_names
 from ftp1_jax.data.transforms import make_transforms
 from ftp1_jax.data.zarr_io import CAMERA_KEYS
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
+from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.embodiment.rotation import matrix_to_pose9
 from ftp1_jax.embodiment.rotation import pose6_to_matrix
 from ftp1_jax.embodiment.schema import TACTILE_IMAGE_SIZE
@@ -387,7 +387,7 @@ def _check_sensor(view: _EpisodeView, found: TactileSensor, spec: SampleSpec, ke
     one warning per (dataset, sensor); ``spec.strict_sensors`` makes both cases a ``DataError``."""
     sensor, ttype, shape = found.sensor, found.type, found.shape
     reg = sensor_registry.get_sensor(sensor) if sensor_registry.has_sensor(sensor) else None
-    if reg is not None and reg.type == ttype and reg.shape == shape:
+    if reg is not None and reg.matches(found):  # image areas: at the configured tactile_image_size
         return
     if reg is None:
         problem = f"unknown tactile sensor {sensor!r}"

@@ -25,6 +25,7 @@ import numpy as np
 
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.schema import sensor_of
 
 # Passed through as they are, where the device batches have them (the policy's one example has no actions).
 _PASS = (
@@ -54,19 +55,13 @@ class TactileSlot:
     on_device: bool
 
 
-def _sensor_of(sample: dict, name: str) -> TactileSensor:
-    """The sensor of group ``name`` of one sample (values (T, N, *shape))."""
-    shape = sample[f"tactile/{name}"].shape[2:]
-    return TactileSensor(str(sample[f"tactile_sensor/{name}"]), str(sample[f"tactile_type/{name}"]), shape)
-
-
 def _groups_by_key(sample: dict) -> dict[str, list[str]]:
     """{tokenizer key: [group names]} of one sample (right hand first, then sorted names)."""
     out: dict[str, list[str]] = {}
     names = sorted(k.split("/", 1)[1] for k in sample if k.startswith("tactile/"))
     names.sort(key=lambda n: (not n.startswith("right_"), n))
     for n in names:
-        out.setdefault(_sensor_of(sample, n).key, []).append(n)
+        out.setdefault(sensor_of(sample, n).key, []).append(n)
     return out
 
 
@@ -80,7 +75,7 @@ def build_schema(
         for key, names in _groups_by_key(s).items():
             arrs = [s[f"tactile/{n}"] for n in names]
             slot = TactileSlot(
-                _sensor_of(s, names[0]),
+                sensor_of(s, names[0]),
                 arrs[0].shape[0],
                 sum(a.shape[1] for a in arrs),
                 str(arrs[0].dtype),

@@ -20,7 +20,7 @@ settings both sides read from the training config, so serving cannot drift from 
    encoder's own per-area image shape);
 4. ``Normalize``: FTP-1 normalisation of state, actions and tactile with the domain's stats (per-domain, then
    shared). With ``images_on_device`` image-type tactile stays uint8 and gets ``tactile_affine/<group>``
-   (2, C) and ``tactile_clip/<group>``; the jitted step applies them (``models/batch.py``), in training and
+   (2, C) and ``tactile_clip/<group>``; the jitted step applies them (``models/observation.py``), in training and
    serving alike;
 5. outputs: ``Unnormalize`` of ``actions`` (shared inverse, then per-domain), float64.
 """

@@ -2,7 +2,7 @@
 
 - :class:`TactileSensor` ``(sensor, type, shape)``: one tactile sensor kind as an encoder sees it; ``.key`` is
   FTP-1's tokenizer / norm-stat key ``f"{sensor}_{type}_{'_'.join(shape)}"``. The model config's
-  ``tactile_sensors``, the tactile bank's encoders, the sensor registry (``data/sensors.py``), the trainer's
+  ``tactile_sensors``, the tactile bank's encoders, the sensor registry (``embodiment/sensors.py``), the trainer's
   batch keys and the policy's tactile groups all use this one type.
 - :class:`TactileGroupSpec` ``(name, sensor, areas, frames, required)``: one group ``<side>_tactile_<group>`` of
   areas of one sensor on one hand, its areas as global function-area slots (0..47; the left hand's + 24 is
@@ -219,3 +219,20 @@ def match_sensor(
             "of their shapes"
         )
     return found[0]
+
+
+def sensor_of(example: Mapping[str, Any], group: str, *, lead: int = 2) -> TactileSensor:
+    """The sensor of tactile group ``group`` of a flat example: ``tactile_sensor/<group>`` and
+    ``tactile_type/<group>`` strings, and the per-area shape of ``tactile/<group>`` after its ``lead`` leading
+    axes ((T, N, *shape): 2, the loader's and the policy's examples; (N, *shape): 1, one robot frame)."""
+    keys = [f"tactile/{group}", f"tactile_sensor/{group}", f"tactile_type/{group}"]
+    missing = [k for k in keys if k not in example]
+    if missing:
+        raise KeyError(f"tactile group {group!r} lacks {missing}; the example has {sorted(example)}")
+    values = example[keys[0]]
+    shape = tuple(int(d) for d in getattr(values, "shape", ()))
+    if len(shape) <= lead:
+        raise ValueError(
+            f"'{keys[0]}': expected {lead} leading axes then the per-area shape, found shape {shape}"
+        )
+    return TactileSensor(str(example[keys[1]]), str(example[keys[2]]), shape[lead:])

@@ -321,7 +321,7 @@ class VLA(nnx.Module):
     def compute_loss(
         self, rng: at.PRNGKeyArray, batch: Mapping[str, Any], *, train: bool = False
     ) -> at.Float[at.Array, ""]:
-        """The training contract: FTP-1's masked loss of one trainer batch dict (see ``models/batch.py``).
+        """The training contract: FTP-1's masked loss of one trainer batch dict (see ``models/observation.py``).
 
         rng: a key or raw uint32[2] key data. There is no augmentation or dropout in the model, so ``train`` only
         documents the call site.

@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from ftp1_jax.data.sensors import get_sensor
-from ftp1_jax.data.sensors import has_sensor
 from ftp1_jax.embodiment import unified
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.sensors import get_sensor
+from ftp1_jax.embodiment.sensors import has_sensor
 from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 

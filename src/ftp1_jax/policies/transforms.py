@@ -30,6 +30,7 @@ from ftp1_jax.data import transforms as data_transforms
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.embodiment.schema import match_sensor
+from ftp1_jax.embodiment.schema import sensor_of
 from ftp1_jax.embodiment.unified import NUM_TACTILE_SLOTS
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.policies import robots as robots_lib
@@ -91,10 +92,7 @@ def check_encoders(example: Mapping[str, Any], sensors: Sequence[TactileSensor])
     ``sensors``; a group prepared to another key is an error naming it (the model would ignore it)."""
     keys = {s.key for s in sensors}
     for name in data_transforms.group_names(example):
-        shape = np.shape(example[f"tactile/{name}"])[2:]
-        found = TactileSensor(
-            str(example[f"tactile_sensor/{name}"]), str(example[f"tactile_type/{name}"]), shape
-        )
+        found = sensor_of(example, name)
         if found.key not in keys:
             raise ValueError(
                 f"observation key 'tactile/{name}': prepared to {found.key}, which the model has no encoder for; "

@@ -76,7 +76,7 @@ def episode_to_zarr(
         out[f"right_tactile_data_{g}"] = frames[name]
         out[f"right_tactile_area_{g}"] = np.tile(np.array(areas, np.int64), (t, 1))
         out[f"right_tactile_sensor_{g}"] = np.array([name] * t)
-        out[f"right_tactile_type_{g}"] = np.array([tactile.SENSOR_TYPES[name]] * t)
+        out[f"right_tactile_type_{g}"] = np.array([tactile.sensor_type(name)] * t)
     return out
 
 

@@ -37,6 +37,7 @@ import jax
 import numpy as np
 
 from ftp1_jax.embodiment import unified
+from ftp1_jax.policies.robots import get_robot_layout
 from ftp1_jax.sim import env as env_mod
 from ftp1_jax.sim import experts
 from ftp1_jax.sim import scene
@@ -47,12 +48,9 @@ GRIPPER_DIM = unified.arm_slice("right", unified.HAND).start + unified.GRIPPER_H
 WRIST_DIMS = slice(0, 3)
 ARM_JOINT_DIMS = slice(9, 12)
 IDENTITY_9D = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], np.float64)
+# {sim sensor: group} of the sim robot layout's right_tactile_<group> (configs/robots/sim.toml)
 GROUP_NAMES = {
-    "SimGelSight": "gelsight",
-    "SimOptical2": "optical2",
-    "SimTaxel4x4x3": "taxel4x4x3",
-    "SimTaxel12x32": "taxel12x32",
-    "SimWristFT": "wristft",
+    g.sensor.sensor: g.name.removeprefix("right_tactile_") for g in get_robot_layout("sim").tactile or ()
 }
 WRIST_RANGE = (np.array([-0.4, -0.4, 0.0]), np.array([0.4, 0.4, 0.5]))
 
@@ -151,7 +149,7 @@ def _observation(
         obs[f"tactile/{g}"] = sens_np[n][i]
         obs[f"tactile_area/{g}"] = np.array(tactile.sensor_areas(n), np.int32)
         obs[f"tactile_sensor/{g}"] = n
-        obs[f"tactile_type/{g}"] = tactile.SENSOR_TYPES[n]
+        obs[f"tactile_type/{g}"] = tactile.sensor_type(n)
     return obs
 
 

@@ -25,23 +25,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ftp1_jax.embodiment.sensors import RegisteredSensor
+from ftp1_jax.embodiment.sensors import get_sensor
 from ftp1_jax.sim import scene
 
 GRID = 16  # height-map samples per pad side
 MARGIN = 0.0012  # m: the gel registers an object closer than this to the pad face
 H_MAX = 0.003  # m: full indentation of the gel
 DOME = 0.0008  # m: the gel face bulges this much at its centre (GelSight gels are slightly domed)
-PAD_AREAS = (0, 1)
-WRIST_FT_AREA = 15
 
-SENSOR_TYPES: dict[str, str] = {
-    "SimGelSight": "image",
-    "SimOptical2": "image",
-    "SimTaxel4x4x3": "matrix",
-    "SimTaxel12x32": "matrix",
-    "SimWristFT": "state",
-}
-SENSOR_NAMES: tuple[str, ...] = tuple(SENSOR_TYPES)
+# The sensors this module renders (``render_sensor``). Their type, per-area shape and function areas are the
+# sensor registry's (configs/sensors/Sim*.json, ``embodiment.sensors``), the one table of sensors.
+SENSOR_NAMES: tuple[str, ...] = ("SimGelSight", "SimOptical2", "SimTaxel4x4x3", "SimTaxel12x32", "SimWristFT")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +60,7 @@ DEFAULT_CALIBRATION: dict[str, SensorCalibration] = {
 
 def check_sensor_names(names: tuple[str, ...] | list[str], where: str) -> tuple[str, ...]:
     """Validate sensor names; raises ValueError naming the unknown ones and the known set."""
-    unknown = [n for n in names if n not in SENSOR_TYPES]
+    unknown = [n for n in names if n not in SENSOR_NAMES]
     if unknown:
         raise ValueError(
             f"{where}: unknown sim sensor(s) {unknown}; expected names from {list(SENSOR_NAMES)}"
@@ -77,22 +72,29 @@ def check_sensor_names(names: tuple[str, ...] | list[str], where: str) -> tuple[
     return tuple(names)
 
 
+def _registered(name: str) -> RegisteredSensor:
+    """The registry entry of sim sensor ``name``."""
+    if name not in SENSOR_NAMES:
+        raise ValueError(f"unknown sim sensor {name!r}; expected one of {list(SENSOR_NAMES)}")
+    return get_sensor(name)
+
+
+def sensor_type(name: str) -> str:
+    """``image`` | ``matrix`` | ``state`` of sim sensor ``name`` (the registry's)."""
+    return _registered(name).type
+
+
 def sensor_shape(name: str, image_size: int) -> tuple[int, tuple[int, ...]]:
-    """(number of areas N, per-area shape) of sensor ``name`` for tactile images of ``image_size``."""
-    if name in ("SimGelSight", "SimOptical2"):
-        return 2, (image_size, image_size, 3)
-    if name == "SimTaxel4x4x3":
-        return 2, (4, 4, 3)
-    if name == "SimTaxel12x32":
-        return 2, (12, 32)
-    if name == "SimWristFT":
-        return 1, (6,)
-    raise ValueError(f"sensor_shape: unknown sim sensor {name!r}; expected one of {list(SENSOR_NAMES)}")
+    """(number of areas N, per-area shape) of sensor ``name`` as rendered for tactile images of ``image_size``
+    (image sensors: (image_size, image_size, C); others: the registry's shape)."""
+    reg = _registered(name)
+    shape = (image_size, image_size, reg.shape[-1]) if reg.type == "image" else reg.shape
+    return len(reg.areas), shape
 
 
 def sensor_areas(name: str) -> tuple[int, ...]:
-    """Function-area ids (FTP-1 MTTS slots, right hand) of the sensor's areas."""
-    return (WRIST_FT_AREA,) if SENSOR_TYPES[name] == "state" else PAD_AREAS
+    """Function-area ids (FTP-1 MTTS slots, right hand) of the sensor's areas (the registry's)."""
+    return _registered(name).areas
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -248,7 +250,7 @@ def render_sensor(
     out = out * calib.gain + calib.offset
     if calib.noise_std > 0:
         out = out + calib.noise_std * jax.random.normal(key, out.shape)
-    if SENSOR_TYPES[name] == "image":
+    if sensor_type(name) == "image":
         return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
     return out.astype(jnp.float32)
 

@@ -34,7 +34,7 @@ class FrameStrip:
     kept frame: main camera | wrist camera | each pad's tactile tile (image / taxel sensors)."""
 
     def __init__(self, sensors: tuple[str, ...], every: int = 5, max_rows: int = 12):
-        self.sensors = [s for s in sensors if tactile.SENSOR_TYPES[s] != "state"]
+        self.sensors = [s for s in sensors if tactile.sensor_type(s) != "state"]
         self.every = every
         self.max_rows = max_rows
         self.rows: list[np.ndarray] = []

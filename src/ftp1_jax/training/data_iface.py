@@ -1,6 +1,7 @@
 """The contract between the trainer and the data pipeline.
 
-A data config (the `data` section) provides `make_train_iterator(layout: BatchLayout) -> BatchIterator`.
+The project's `DataConfig` is read by `ftp1_jax.data.loader.make_train_iterator(config, layout)`; another data
+section provides `make_train_iterator(layout: BatchLayout) -> BatchIterator` (both return a `BatchIterator`).
 Each `next(it)` returns this process's share of one global step: a dict of numpy arrays whose leading dim is
 `layout.num_local_devices * layout.local_batch_size`; rows [i*B, (i+1)*B) go to this process's i-th device
 (mesh order) and all come from one domain. Required keys: `domain_id` int32[rows], `tactile_present/<key>`

@@ -2,9 +2,12 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
-from ftp1_jax.data import sensors
+from ftp1_jax.embodiment import sensors
+from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.schema import sensor_of
 
 PAPER_SENSORS = {
     "GelSightMini",
@@ -50,9 +53,7 @@ def test_unknown_sensor_error_says_how_to_add_it():
 
 def test_register_and_extend_by_folder(tmp_path, monkeypatch):
     (tmp_path / "mine.json").write_text(
-        json.dumps(
-            [{"name": "TestOnlyTaxel", "type": "matrix", "per_area_shape": [4, 4, 3], "areas": [0, 1]}]
-        )
+        json.dumps([{"sensor": "TestOnlyTaxel", "type": "matrix", "shape": [4, 4, 3], "areas": [0, 1]}])
     )
     monkeypatch.setenv("FTP1_SENSOR_CONFIG_DIRS", str(tmp_path))
     sensors.reload_registry()
@@ -78,4 +79,44 @@ def test_bad_specs_are_rejected():
     with pytest.raises(ValueError, match=r"areas must be in 0\.\.23"):
         sensors.RegisteredSensor("X", "state", (6,), (30,))
     with pytest.raises(ValueError, match="unknown fields"):
-        sensors.RegisteredSensor.from_dict({"name": "X", "type": "state", "per_area_shape": [1], "shape": 2})
+        sensors.RegisteredSensor.from_dict({"sensor": "X", "type": "state", "shape": [1], "name": "X"})
+
+
+def test_registry_entries_match_the_data_they_describe():
+    """An image sensor's height and width are the loader's (data.tactile_image_size); type, channels and every
+    other sensor's shape must agree."""
+    gel = sensors.get_sensor("SimGelSight")
+    assert gel.matches(TactileSensor("SimGelSight", "image", (32, 32, 3)))
+    assert gel.matches(TactileSensor("SimGelSight", "image", (224, 224, 3)))
+    assert not gel.matches(TactileSensor("SimGelSight", "image", (32, 32, 4)))
+    assert not gel.matches(TactileSensor("SimGelSight", "matrix", (32, 32, 3)))
+    assert not gel.matches(TactileSensor("GelSightMini", "image", (224, 224, 3)))
+    pax = sensors.get_sensor("PaxiniGen3")
+    assert pax.matches(TactileSensor("PaxiniGen3", "matrix", (10, 10, 3)))
+    assert not pax.matches(TactileSensor("PaxiniGen3", "matrix", (3, 3, 3)))
+
+
+def test_json_fields_are_spelled_as_the_sensor_type():
+    entry = sensors.RegisteredSensor.from_dict({"sensor": "X", "type": "state", "shape": [6], "areas": [15]})
+    assert (entry.sensor, entry.type, entry.shape, entry.areas) == ("X", "state", (6,), (15,))
+    assert sensors.RegisteredSensor.from_dict(entry.to_dict()) == entry
+    with pytest.raises(ValueError, match=r"unknown fields \['name', 'per_area_shape'\]"):
+        sensors.RegisteredSensor.from_dict({"name": "X", "type": "state", "per_area_shape": [6]})
+
+
+def test_sensor_of_reads_a_flat_example():
+    ex = {
+        "tactile/g": np.zeros((1, 2, 4, 4, 3), np.float32),
+        "tactile_sensor/g": np.str_("XelaUSkin"),
+        "tactile_type/g": "matrix",
+    }
+    assert sensor_of(ex, "g") == TactileSensor("XelaUSkin", "matrix", (4, 4, 3))
+    assert sensor_of({**ex, "tactile/g": ex["tactile/g"][0]}, "g", lead=1).key == "XelaUSkin_matrix_4_4_3"
+    with pytest.raises(
+        KeyError, match=r"tactile group 'h' lacks \['tactile/h', 'tactile_sensor/h', 'tactile_type/h'\]"
+    ):
+        sensor_of(ex, "h")
+    with pytest.raises(
+        ValueError, match=r"'tactile/g': expected 2 leading axes then the per-area shape, found shape \(2,\)"
+    ):
+        sensor_of({**ex, "tactile/g": np.zeros(2)}, "g")

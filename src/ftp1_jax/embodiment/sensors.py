@@ -4,10 +4,12 @@ Entries live in ``configs/sensors/*.json`` (one JSON object, or a list of object
 the folder is loaded, so adding a sensor is adding a file). Extra folders can be named in the environment
 variable ``FTP1_SENSOR_CONFIG_DIRS`` (``os.pathsep``-separated). ``register_sensor`` adds one at run time.
 
-Fields: ``name`` (as stored in ``<side>_tactile_sensor_<group>``), ``type`` (``image`` | ``matrix`` |
-``state`` | ``binary``), ``per_area_shape`` (the shape of one area **after** the loader: image sensors are
-(224, 224, 3) because the loader resizes every image area), ``areas`` (default function-area ids per hand,
-0..23), and optional ``description``, ``evidence``, ``used_by``.
+Fields, spelled as ``TactileSensor``'s: ``sensor`` (the name, as stored in ``<side>_tactile_sensor_<group>``),
+``type`` (``image`` | ``matrix`` | ``state`` | ``binary``), ``shape`` (the shape of one area **after** the
+loader: image sensors are (224, 224, 3), FTP-1's size, the default ``data.tactile_image_size``; a config may
+deliver them at another height and width, see ``matches``), ``areas`` (default function-area ids per hand,
+0..23), and optional ``description``, ``evidence``, ``used_by``. The simulator reads its sensors' types and
+areas here too (``sim/tactile.py``): this folder is the one table of sensors.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from typing import Any
 from ftp1_jax.embodiment.schema import TACTILE_IMAGE_SIZE
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.embodiment.unified import AREAS_PER_HAND
+from ftp1_jax.shared.configs import config_dir
 
-JSON_FIELDS = ("name", "type", "per_area_shape", "areas", "description", "evidence", "used_by")
+JSON_FIELDS = ("sensor", "type", "shape", "areas", "description", "evidence", "used_by")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,31 +58,43 @@ class RegisteredSensor(TactileSensor):
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], *, where: str = "") -> RegisteredSensor:
-        """From a ``configs/sensors/*.json`` object: ``name``, ``type``, ``per_area_shape`` and optional
-        ``areas``, ``description``, ``evidence``, ``used_by``."""
-        where = where or str(d.get("name"))
+        """From a ``configs/sensors/*.json`` object: ``sensor``, ``type``, ``shape`` and optional ``areas``,
+        ``description``, ``evidence``, ``used_by``."""
+        where = where or str(d.get("sensor"))
         unknown = set(d) - set(JSON_FIELDS)
         if unknown:
-            raise ValueError(f"sensor config {where}: unknown fields {sorted(unknown)}")
-        missing = {"name", "type", "per_area_shape"} - set(d)
+            raise ValueError(
+                f"sensor config {where}: unknown fields {sorted(unknown)}; expected fields {list(JSON_FIELDS)}"
+            )
+        missing = {"sensor", "type", "shape"} - set(d)
         if missing:
             raise ValueError(f"sensor config {where}: missing fields {sorted(missing)}")
         return cls(
-            d["name"],
+            d["sensor"],
             d["type"],
-            tuple(d["per_area_shape"]),
+            tuple(d["shape"]),
             tuple(d.get("areas", ())),
             d.get("description", ""),
             d.get("evidence", ""),
             tuple(d.get("used_by", ())),
         )
 
+    def matches(self, found: TactileSensor) -> bool:
+        """Whether data delivering ``found`` agrees with this entry: the same type and per-area shape, where an
+        image sensor's height and width are the loader's choice (``data.tactile_image_size``, 224 by default),
+        so only its channels must agree."""
+        if found.sensor != self.sensor or found.type != self.type:
+            return False
+        if self.type == "image":
+            return len(found.shape) == len(self.shape) and found.shape[-1] == self.shape[-1]
+        return found.shape == self.shape
+
     def to_dict(self) -> dict[str, Any]:
         """The ``configs/sensors/*.json`` object (the inverse of ``from_dict``)."""
         return {
-            "name": self.sensor,
+            "sensor": self.sensor,
             "type": self.type,
-            "per_area_shape": list(self.shape),
+            "shape": list(self.shape),
             "areas": list(self.areas),
             "description": self.description,
             "evidence": self.evidence,
@@ -90,8 +105,6 @@ class RegisteredSensor(TactileSensor):
 def default_config_dirs() -> list[pathlib.Path]:
     """The ``sensors`` config folder (``shared.configs.config_dir``: packaged, or ``$FTP1_CONFIG_DIR/sensors``),
     plus ``$FTP1_SENSOR_CONFIG_DIRS``."""
-    from ftp1_jax.shared.configs import config_dir
-
     dirs: list[pathlib.Path] = [config_dir("sensors")]
     extra = os.environ.get("FTP1_SENSOR_CONFIG_DIRS", "")
     dirs.extend(pathlib.Path(p) for p in extra.split(os.pathsep) if p)
@@ -151,15 +164,15 @@ def get_sensor(name: str) -> RegisteredSensor:
     except KeyError:
         raise KeyError(
             f"unknown tactile sensor {name!r}; registered: {list_sensors()}. Add configs/sensors/{name}.json "
-            f'(e.g. {{"name": "{name}", "type": "matrix", "per_area_shape": [4, 4, 3], "areas": [0, 1]}}) '
-            "or call ftp1_jax.data.sensors.register_sensor(...)"
+            f'(e.g. {{"sensor": "{name}", "type": "matrix", "shape": [4, 4, 3], "areas": [0, 1]}}) '
+            "or call ftp1_jax.embodiment.sensors.register_sensor(...)"
         ) from None
 
 
 def register_sensor(
     name: str | RegisteredSensor,
     type: str | None = None,
-    per_area_shape: Sequence[int] | None = None,
+    shape: Sequence[int] | None = None,
     areas: Sequence[int] = (),
     *,
     description: str = "",
@@ -169,9 +182,9 @@ def register_sensor(
     if isinstance(name, RegisteredSensor):
         spec = name
     else:
-        if type is None or per_area_shape is None:
-            raise ValueError("register_sensor: type and per_area_shape are required")
-        spec = RegisteredSensor(name, type, tuple(per_area_shape), tuple(areas), description=description)
+        if type is None or shape is None:
+            raise ValueError("register_sensor: type and shape are required")
+        spec = RegisteredSensor(name, type, tuple(shape), tuple(areas), description=description)
     reg = _registry()
     if spec.sensor in reg and reg[spec.sensor] != spec and not overwrite:
         raise ValueError(
