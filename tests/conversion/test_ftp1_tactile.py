@@ -79,7 +79,7 @@ def test_t3_encoder_and_trunk_geometry_may_differ(shared_reference):
     from ftp1_jax.conversion.ftp1 import t3_config_from_ftp1
     from ftp1_jax.models import ftp1_parts
     from ftp1_jax.models.config import ModelConfig
-    from ftp1_jax.models.tactile import ViTGeometry
+    from ftp1_jax.models.vit import ViTGeometry
 
     fixture = shared_reference / "ftp1_fixtures" / "tiny_c"
     sizes = json.loads((fixture / "tiny_overrides.json").read_text())

@@ -16,6 +16,7 @@ from ftp1_jax.conversion import tree_map
 from ftp1_jax.conversion.torch_pickle import load_state_dict
 from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
+from ftp1_jax.models.vit import ViTGeometry
 from ftp1_jax.tools import parity_t3
 
 OUTPUTS = ("encoder_embed_tokens", "encoder_tokens", "trunk_tokens", "cls_feature", "trunk_global_pool")
@@ -62,7 +63,9 @@ def test_t3_geometry_and_heads(fixture_dir, state_dicts):
         (224, 224),
     )
     geo_t = t3.t3_trunk_geometry(trunk_sd, num_heads=4)
-    assert (geo_t.width, geo_t.depth, geo_t.mlp_dim) == (64, 3, 256)
+    assert geo_t == ViTGeometry(64, 3, 4, 256)  # a trunk has no image input
+    with pytest.raises(ValueError, match=r"build_encoder: \['patch_size', 'in_chans', 'img_size'\] unset"):
+        geo_t.build_encoder(rngs=nnx.Rngs(0))
     # width 64 has no standard head count: refusing beats guessing
     with pytest.raises(t3.ConversionError, match="pass num_heads"):
         t3.t3_encoder_geometry(enc_sd)
@@ -134,7 +137,7 @@ def test_t3_main_convert_writes_orbax(fixture_dir, state_dicts, tmp_path):
         np.testing.assert_array_equal(np.asarray(flat_back[p]), v)
     # loadable into a fresh module straight from the file's (string-keyed) tree
     enc = module_from_params(
-        lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4).build(rngs=nnx.Rngs(0)),
+        lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4).build_encoder(rngs=nnx.Rngs(0)),
         back["encoders"]["mini"],
     )
     np.testing.assert_array_equal(np.asarray(enc.pos_embed[...]), enc_sd["pos_embed"])
@@ -168,7 +171,9 @@ def test_t3_encoder_at_other_image_size(state_dicts):
     params = t3.convert_t3_encoder(enc_sd, num_heads=4, img_size=(112, 112))
     assert params["pos_embed"].shape == (1, 1 + 49, 64)
     enc = module_from_params(
-        lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4, img_size=(112, 112)).build(rngs=nnx.Rngs(0)),
+        lambda: t3.t3_encoder_geometry(enc_sd, num_heads=4, img_size=(112, 112)).build_encoder(
+            rngs=nnx.Rngs(0)
+        ),
         params,
     )
     assert enc(np.zeros((1, 112, 112, 3), np.float32)).shape == (1, 50, 64)
@@ -178,15 +183,15 @@ def test_full_size_t3_medium_key_set_is_exactly_covered(shared_reference):
     """Rules + abstract full-size modules (no allocation) reproduce t3_medium's key list and shapes."""
     listing = json.loads((shared_reference / "t3_fixtures" / "t3_medium_state_dict_keys.json").read_text())
     cfg = listing["config"]
-    enc_geo = t3.T3EncoderGeometry(
-        cfg["embed_dim"], cfg["encoder_depth"], cfg["num_heads"], 3072, 16, 3, (224, 224)
+    enc_geo = ViTGeometry(cfg["embed_dim"], cfg["encoder_depth"], cfg["num_heads"], 3072).with_image(
+        (224, 224), 3, 16
     )
-    trunk_geo = t3.T3TrunkGeometry(cfg["embed_dim"], cfg["trunk_depth"], cfg["num_heads"], 3072)
-    for part, geo, rules in (
-        ("encoder", enc_geo, t3.t3_encoder_rules("", (), enc_geo.depth)),
-        ("trunk", trunk_geo, t3.t3_trunk_rules("", (), trunk_geo.depth)),
+    trunk_geo = ViTGeometry(cfg["embed_dim"], cfg["trunk_depth"], cfg["num_heads"], 3072)
+    for part, build, rules in (
+        ("encoder", enc_geo.build_encoder, t3.t3_encoder_rules("", (), enc_geo.depth)),
+        ("trunk", trunk_geo.build_trunk, t3.t3_trunk_rules("", (), trunk_geo.depth)),
     ):
-        target = flatten_dict(abstract_params(lambda geo=geo: geo.build(rngs=nnx.Rngs(0))))
+        target = flatten_dict(abstract_params(lambda build=build: build(rngs=nnx.Rngs(0))))
         by_str = {tree_map.path_str(p): v for p, v in target.items()}
         ours = {
             r.src: tree_map.source_shape(r.kind, tuple(by_str[tree_map.path_str(r.dst)].shape)) for r in rules

@@ -41,10 +41,10 @@ from ftp1_jax.models.loading import abstract_params
 from ftp1_jax.models.loading import module_from_params
 from ftp1_jax.models.tactile import TactileBankConfig
 from ftp1_jax.models.tactile import TactileEncoderBank
-from ftp1_jax.models.tactile import ViTGeometry
 from ftp1_jax.models.tactile import bank_config_from_tactile_input_config
 from ftp1_jax.models.tactile import groups_from_batch
 from ftp1_jax.models.tactile_encoders import StateEncoder
+from ftp1_jax.models.vit import ViTGeometry
 
 PREFIX = "hpt_tactile_encoder."
 SHARED_PREFIX = PREFIX + "shared_image_chunk_encoder."

@@ -14,7 +14,6 @@ to the checkpoint, or timm's width -> heads table (192: 3, 384: 6, 768: 12, 1024
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import pathlib
@@ -22,7 +21,6 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
-import jax
 import numpy as np
 from flax import nnx
 
@@ -33,8 +31,7 @@ from ftp1_jax.conversion.tree_map import ConversionResult
 from ftp1_jax.conversion.tree_map import Rule
 from ftp1_jax.conversion.tree_map import convert_by_rules
 from ftp1_jax.models.loading import abstract_params
-from ftp1_jax.models.vit import T3SensorEncoder
-from ftp1_jax.models.vit import T3Trunk
+from ftp1_jax.models.vit import ViTGeometry
 from ftp1_jax.shared import params_io
 from ftp1_jax.shared.files import atomic_write_text
 
@@ -106,52 +103,6 @@ def block_depth(sd: Mapping[str, Any], prefix: str = "") -> int:
     return max(idx) + 1 if idx else 0
 
 
-@dataclasses.dataclass(frozen=True)
-class T3EncoderGeometry:
-    """Geometry of a T3 ``ViTEncoder`` as read from its state dict."""
-
-    width: int
-    depth: int
-    num_heads: int
-    mlp_dim: int
-    patch_size: int
-    in_chans: int
-    img_size: tuple[int, int]
-
-    def build(self, *, dtype=jax.numpy.float32, rngs: nnx.Rngs) -> T3SensorEncoder:
-        return T3SensorEncoder(
-            img_size=self.img_size,
-            width=self.width,
-            depth=self.depth,
-            num_heads=self.num_heads,
-            mlp_dim=self.mlp_dim,
-            patch_size=self.patch_size,
-            in_chans=self.in_chans,
-            dtype=dtype,
-            rngs=rngs,
-        )
-
-
-@dataclasses.dataclass(frozen=True)
-class T3TrunkGeometry:
-    """Geometry of a T3 ``TransformerTrunk`` as read from its state dict."""
-
-    width: int
-    depth: int
-    num_heads: int
-    mlp_dim: int
-
-    def build(self, *, dtype=jax.numpy.float32, rngs: nnx.Rngs) -> T3Trunk:
-        return T3Trunk(
-            width=self.width,
-            depth=self.depth,
-            num_heads=self.num_heads,
-            mlp_dim=self.mlp_dim,
-            dtype=dtype,
-            rngs=rngs,
-        )
-
-
 def _heads(width: int, num_heads: int | None, where: str) -> int:
     if num_heads is None:
         if width not in STANDARD_HEADS:
@@ -171,7 +122,7 @@ def t3_encoder_geometry(
     img_size: tuple[int, int] | None = None,
     prefix: str = "",
     where: str = "encoder",
-) -> T3EncoderGeometry:
+) -> ViTGeometry:
     """Read the encoder geometry from state-dict shapes (square token grid unless ``img_size`` given)."""
     width = _need(sd, prefix + "cls_token", 3, where)[-1]
     e, c, p, p2 = _need(sd, prefix + "patch_embed.proj.weight", 4, where)
@@ -191,19 +142,19 @@ def t3_encoder_geometry(
                 f"{where}: key {prefix}pos_embed has {n_tok - 1} patch rows, not a square grid; pass img_size"
             )
         img_size = (g * p, g * p)
-    return T3EncoderGeometry(width, depth, _heads(width, num_heads, where), mlp, p, c, tuple(img_size))
+    return ViTGeometry(width, depth, _heads(width, num_heads, where), mlp).with_image(img_size, c, p)
 
 
 def t3_trunk_geometry(
     sd: Mapping[str, np.ndarray], *, num_heads: int | None = None, prefix: str = "", where: str = "trunk"
-) -> T3TrunkGeometry:
+) -> ViTGeometry:
     """Read the trunk geometry from state-dict shapes."""
     width = _need(sd, prefix + "norm.weight", 1, where)[0]
     depth = block_depth(sd, prefix)
     if depth == 0:
         raise ConversionError(f"{where}: no '{prefix}blocks.<i>.' keys")
     mlp = _need(sd, f"{prefix}blocks.0.mlp.fc1.weight", 2, where)[0]
-    return T3TrunkGeometry(width, depth, _heads(width, num_heads, where), mlp)
+    return ViTGeometry(width, depth, _heads(width, num_heads, where), mlp)
 
 
 # ---- public conversion ---------------------------------------------------------------------------------
@@ -230,18 +181,18 @@ def convert_t3_trunk(
     return _convert_t3_trunk(state_dict, num_heads=num_heads, where=where)[0].params
 
 
-def _convert_t3_encoder(sd, *, num_heads, img_size, where) -> tuple[ConversionResult, T3EncoderGeometry]:
+def _convert_t3_encoder(sd, *, num_heads, img_size, where) -> tuple[ConversionResult, ViTGeometry]:
     geo = t3_encoder_geometry(sd, num_heads=num_heads, img_size=img_size, where=where)
     grid = (geo.img_size[0] // geo.patch_size, geo.img_size[1] // geo.patch_size)
     if img_size is not None and np.shape(sd["pos_embed"])[1] != 1 + grid[0] * grid[1]:
         sd = dict(sd, pos_embed=interpolate_pos_embed(sd["pos_embed"], grid))
-    target = abstract_params(lambda: geo.build(rngs=nnx.Rngs(0)))
+    target = abstract_params(lambda: geo.build_encoder(rngs=nnx.Rngs(0)))
     return convert_by_rules(sd, t3_encoder_rules("", (), geo.depth), target, where=where), geo
 
 
-def _convert_t3_trunk(sd, *, num_heads, where) -> tuple[ConversionResult, T3TrunkGeometry]:
+def _convert_t3_trunk(sd, *, num_heads, where) -> tuple[ConversionResult, ViTGeometry]:
     geo = t3_trunk_geometry(sd, num_heads=num_heads, where=where)
-    target = abstract_params(lambda: geo.build(rngs=nnx.Rngs(0)))
+    target = abstract_params(lambda: geo.build_trunk(rngs=nnx.Rngs(0)))
     return convert_by_rules(sd, t3_trunk_rules("", (), geo.depth), target, where=where), geo
 
 
@@ -302,7 +253,7 @@ def convert_t3_checkpoint(
         res, geo = _convert_t3_encoder(load_state_dict(f), num_heads=num_heads, img_size=None, where=str(f))
         encoders[f.stem] = res.params
         report["files"][str(f.relative_to(src_dir))] = {
-            "geometry": dataclasses.asdict(geo),
+            "geometry": geo.to_dict(),
             "used": res.used,
             "skipped": res.skipped,
         }
@@ -313,7 +264,7 @@ def convert_t3_checkpoint(
         )
         trunk = res.params
         report["files"]["trunk.pth"] = {
-            "geometry": dataclasses.asdict(geo),
+            "geometry": geo.to_dict(),
             "used": res.used,
             "skipped": res.skipped,
         }

@@ -19,6 +19,7 @@ from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models import gemma
 from ftp1_jax.models import siglip
 from ftp1_jax.models.lora import LoRAConfig
+from ftp1_jax.models.vit import ViTGeometry
 from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import deep_merge
 from ftp1_jax.shared.presets import load_preset
@@ -147,6 +148,23 @@ class ModelConfig:
     def siglip(self) -> siglip.SiglipConfig:
         return siglip.get_siglip_config(
             self.siglip_variant, image_size=self.image_size, **self.siglip_overrides
+        )
+
+    @property
+    def t3_encoder(self) -> ViTGeometry:
+        """The per-sensor T3 image encoder's geometry, from ``t3`` (its image input: the bank's, per sensor)."""
+        t3 = self.t3
+        return ViTGeometry(t3["width"], t3["encoder_depth"], t3["num_heads"], t3["mlp_dim"])
+
+    @property
+    def t3_trunk(self) -> ViTGeometry:
+        """The shared T3 trunk's geometry, from ``t3`` (heads and MLP width default to the encoder's)."""
+        t3 = self.t3
+        return ViTGeometry(
+            t3["width"],
+            t3["trunk_depth"],
+            t3.get("trunk_num_heads", t3["num_heads"]),
+            t3.get("trunk_mlp_dim", t3["mlp_dim"]),
         )
 
     @property

@@ -19,23 +19,15 @@ PROPRIO_LN_EPS = 1e-5
 
 
 def bank_config(cfg) -> tactile_lib.TactileBankConfig:
-    """The tactile bank geometry of a ModelConfig (encoders from ``cfg.tactile_sensors``, T3 sizes from ``cfg.t3``;
-    the trunk's heads / MLP width are ``trunk_num_heads`` / ``trunk_mlp_dim`` when given, else the encoder's)."""
-    t3 = cfg.t3
+    """The tactile bank geometry of a ModelConfig (encoders from ``cfg.tactile_sensors``, T3 sizes from
+    ``cfg.t3_encoder`` / ``cfg.t3_trunk``)."""
     return tactile_lib.TactileBankConfig(
         token_dim=cfg.tactile_width,
         specs=unique_sensors(cfg.tactile_sensors),
         fourier_dim=cfg.fourier_dim,
-        patch_size=t3["patch"],
-        image_encoder=tactile_lib.ViTGeometry(
-            t3["width"], t3["encoder_depth"], t3["num_heads"], t3["mlp_dim"]
-        ),
-        trunk=tactile_lib.ViTGeometry(
-            t3["width"],
-            t3["trunk_depth"],
-            t3.get("trunk_num_heads", t3["num_heads"]),
-            t3.get("trunk_mlp_dim", t3["mlp_dim"]),
-        ),
+        patch_size=cfg.t3["patch"],
+        image_encoder=cfg.t3_encoder,
+        trunk=cfg.t3_trunk,
         shared_trunk=bool(cfg.tactile_shared_trunk),
     )
 

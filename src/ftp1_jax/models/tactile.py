@@ -40,22 +40,11 @@ from ftp1_jax.models.tactile_encoders import BinaryEncoder
 from ftp1_jax.models.tactile_encoders import SharedImageTrunk
 from ftp1_jax.models.tactile_encoders import StateEncoder
 from ftp1_jax.models.tactile_encoders import UnifiedProj
-from ftp1_jax.models.vit import ENCODER_LN_EPS
-from ftp1_jax.models.vit import T3SensorEncoder
+from ftp1_jax.models.vit import ViTGeometry
 
 # --------------------------------------------------------------------------------------------------
 # Config
 # --------------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class ViTGeometry:
-    """Width E, depth, heads and MLP width of a T3 ViT stack."""
-
-    width: int
-    depth: int
-    num_heads: int
-    mlp_dim: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,8 +63,8 @@ class TactileBankConfig:
     fourier_max_period: float = 1.0
     cnn_num_layers: int = 3
     patch_size: int = 16
-    image_encoder: ViTGeometry = ViTGeometry(768, 3, 12, 3072)
-    trunk: ViTGeometry = ViTGeometry(768, 9, 12, 3072)
+    image_encoder: ViTGeometry = ViTGeometry(768, 3, 12, 3072)  # noqa: RUF009 (frozen)
+    trunk: ViTGeometry = ViTGeometry(768, 9, 12, 3072)  # noqa: RUF009 (frozen)
     shared_trunk: bool = False  # build the shared image trunk even when no key is an image
     domains: Mapping[str, Mapping[str, TactileGroupSpec]] = dataclasses.field(
         default_factory=dict, hash=False, compare=False
@@ -168,19 +157,8 @@ class TactileEncoderBank(nnx.Module):
         for spec in config.specs:
             if spec.type == "image":
                 hw, chans, _ = image_hwc(spec.shape)
-                g = config.image_encoder
-                encoders[spec.key] = T3SensorEncoder(
-                    img_size=hw,
-                    width=g.width,
-                    depth=g.depth,
-                    num_heads=g.num_heads,
-                    mlp_dim=g.mlp_dim,
-                    patch_size=config.patch_size,
-                    in_chans=chans,
-                    ln_eps=ENCODER_LN_EPS,
-                    dtype=dtype,
-                    rngs=rngs,
-                )
+                geometry = config.image_encoder.with_image(hw, chans, config.patch_size)
+                encoders[spec.key] = geometry.build_encoder(dtype=dtype, rngs=rngs)
             elif spec.type == "matrix":
                 encoders[spec.key] = ArrayEncoder(
                     spec.shape, d, num_layers=config.cnn_num_layers, dtype=dtype, rngs=rngs, **fourier

@@ -5,6 +5,8 @@
 - :class:`T3SensorEncoder`: T3's per-sensor ``ViTEncoder`` (patch-16 conv, CLS + learned ``pos_embed``,
   blocks with LayerNorm eps 1e-6, no final norm and no head).
 - :class:`T3Trunk`: T3's ``TransformerTrunk`` (blocks + final LayerNorm, eps 1e-5) with the three T3 poolings.
+- :class:`ViTGeometry`: the one description of such a stack's sizes (``ModelConfig.t3_encoder`` / ``t3_trunk``,
+  the tactile bank, the T3 importer's reading of a checkpoint), with ``build_encoder()`` / ``build_trunk()``.
 
 Param trees (``nnx.to_pure_dict``), D width, N heads, H head dim, F MLP width:
 ``ViTBlock``: ``norm1/{scale,bias} (D,)``, ``attn/qkv/kernel (D,3,N,H)``, ``attn/qkv/bias (3,N,H)``,
@@ -16,6 +18,7 @@ Param trees (``nnx.to_pure_dict``), D width, N heads, H head dim, F MLP width:
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import jax
@@ -210,3 +213,60 @@ class T3Trunk(nnx.Module):
         if pooling == "global":
             return x[:, 1:].mean(axis=1)
         raise ValueError(f"T3Trunk: pooling must be 'none', 'cls' or 'global', found {pooling!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTGeometry:
+    """Width D, depth, heads N and MLP width F of a T3 ViT stack. A per-sensor encoder also has its image input
+    (``patch_size``, ``in_chans``, ``img_size`` (H, W)); a trunk leaves them None."""
+
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    patch_size: int | None = None
+    in_chans: int | None = None
+    img_size: tuple[int, int] | None = None
+
+    def with_image(self, img_size: tuple[int, int], in_chans: int, patch_size: int) -> ViTGeometry:
+        """This stack as an encoder of (H, W) = ``img_size`` images of ``in_chans`` channels in ``patch_size``
+        patches."""
+        return dataclasses.replace(
+            self, patch_size=int(patch_size), in_chans=int(in_chans), img_size=tuple(int(x) for x in img_size)
+        )
+
+    def build_encoder(self, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs) -> T3SensorEncoder:
+        """The ``T3SensorEncoder`` of this geometry (its image input must be set: ``with_image``)."""
+        missing = [f for f in ("patch_size", "in_chans", "img_size") if getattr(self, f) is None]
+        if missing:
+            raise ValueError(f"ViTGeometry.build_encoder: {missing} unset in {self}; use with_image(...)")
+        return T3SensorEncoder(
+            img_size=self.img_size,
+            width=self.width,
+            depth=self.depth,
+            num_heads=self.num_heads,
+            mlp_dim=self.mlp_dim,
+            patch_size=self.patch_size,
+            in_chans=self.in_chans,
+            dtype=dtype,
+            rngs=rngs,
+        )
+
+    def build_trunk(self, *, dtype: jnp.dtype = jnp.float32, rngs: nnx.Rngs) -> T3Trunk:
+        """The ``T3Trunk`` of this geometry."""
+        return T3Trunk(
+            width=self.width,
+            depth=self.depth,
+            num_heads=self.num_heads,
+            mlp_dim=self.mlp_dim,
+            dtype=dtype,
+            rngs=rngs,
+        )
+
+    def to_dict(self) -> dict:
+        """The set fields (the T3 conversion report's ``geometry``)."""
+        return {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in dataclasses.asdict(self).items()
+            if v is not None
+        }

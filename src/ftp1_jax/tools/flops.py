@@ -57,10 +57,10 @@ def model_flops(
     prefix = siglip + _gemma(cfg.vlm, t_prefix, t_prefix)
     tactile = 0.0
     if cfg.variant == "ftp1":
-        t3 = cfg.t3
-        pad_tokens = (224 // t3["patch"]) ** 2 + 1
-        encoder = _vit(t3["width"], t3["encoder_depth"], t3["mlp_dim"], pad_tokens, t3["patch"] ** 2 * 3)
-        trunk = _vit(t3["width"], t3["trunk_depth"], t3.get("trunk_mlp_dim", t3["mlp_dim"]), pad_tokens, 0)
+        patch, enc, trk = cfg.t3["patch"], cfg.t3_encoder, cfg.t3_trunk
+        pad_tokens = (224 // patch) ** 2 + 1
+        encoder = _vit(enc.width, enc.depth, enc.mlp_dim, pad_tokens, patch**2 * 3)
+        trunk = _vit(trk.width, trk.depth, trk.mlp_dim, pad_tokens, 0)
         per_pad = encoder + trunk
         tactile = image_pads * per_pad + _gemma(cfg.tactile_expert, 48, 48)
     keys = t_prefix + (48 if cfg.variant == "ftp1" else 0) + cfg.action_horizon

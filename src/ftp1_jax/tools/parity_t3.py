@@ -51,13 +51,13 @@ def build_from_fixture(
     enc_sd = load_state_dict(enc_file)
     geo_e = t3.t3_encoder_geometry(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file))
     encoder = module_from_params(
-        lambda: geo_e.build(rngs=nnx.Rngs(0)),
+        lambda: geo_e.build_encoder(rngs=nnx.Rngs(0)),
         t3.convert_t3_encoder(enc_sd, num_heads=enc_heads, img_size=img_size, where=str(enc_file)),
     )
     trunk_sd = load_state_dict(ckpt / "trunk.pth")
     geo_t = t3.t3_trunk_geometry(trunk_sd, num_heads=trunk_heads, where=str(ckpt / "trunk.pth"))
     trunk = module_from_params(
-        lambda: geo_t.build(rngs=nnx.Rngs(0)), t3.convert_t3_trunk(trunk_sd, num_heads=trunk_heads)
+        lambda: geo_t.build_trunk(rngs=nnx.Rngs(0)), t3.convert_t3_trunk(trunk_sd, num_heads=trunk_heads)
     )
     return encoder, trunk, sensor
 
