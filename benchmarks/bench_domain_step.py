@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pathlib
-import sys
 import time
 
 
@@ -29,16 +27,15 @@ def main() -> None:
         os.environ["XLA_FLAGS"] = (
             f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={args.devices}"
         )
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests" / "training"))
 
     import jax
     import numpy as np
-    from toy_model import DOMAINS
-    from toy_model import ToyDataConfig
-    from toy_model import ToyModelConfig
-    from toy_model import make_device_batch
-    from toy_model import stack
 
+    from ftp1_jax.testing.toy_model import DOMAINS
+    from ftp1_jax.testing.toy_model import ToyDataConfig
+    from ftp1_jax.testing.toy_model import ToyModelConfig
+    from ftp1_jax.testing.toy_model import make_device_batch
+    from ftp1_jax.testing.toy_model import stack
     from ftp1_jax.training import config as _config
     from ftp1_jax.training import domain_step as _domain_step
     from ftp1_jax.training import init as _init

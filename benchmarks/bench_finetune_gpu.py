@@ -23,22 +23,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import pathlib
 import subprocess
 import sys
-import time
 
 SETUPS = ("full", "lora", "lora_frozen_siglip")
 HERE = pathlib.Path(__file__).resolve().parent
-
-
-def _bench_train_gpu():
-    spec = importlib.util.spec_from_file_location("bench_train_gpu", HERE / "bench_train_gpu.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def setup_config(
@@ -85,12 +76,10 @@ def run_one(args: argparse.Namespace) -> dict:
     """One setup at one per-device batch in this process; returns the measurements."""
     import jax
     import numpy as np
-    from jax.sharding import NamedSharding
 
     from ftp1_jax.models import lora
-    from ftp1_jax.training import domain_step
-    from ftp1_jax.training import init as train_init
-    from ftp1_jax.training import sharding
+    from ftp1_jax.testing.fakes import fake_batch
+    from ftp1_jax.testing.timing import time_train_steps
     from ftp1_jax.training import state as train_state
 
     n = jax.device_count()
@@ -103,22 +92,12 @@ def run_one(args: argparse.Namespace) -> dict:
         batch=args.batch,
         devices=n,
     )
-    mesh = sharding.make_mesh(cfg.sharding)
-    t0 = time.perf_counter()
-    spec, state = train_init.create_state(cfg.model.create, cfg, mesh)
-    jax.block_until_ready(state)
-    init_s = time.perf_counter() - t0
-    trainable, frozen = train_state.split_trainable(state.params, spec.trainable)
+    timing = time_train_steps(cfg, fake_batch(cfg.model, args.batch * n, mask_fraction=0.3), iters=args.iters)
+    init_s, compile_s, metrics = timing.init_s, timing.compile_s, timing.metrics
+    trainable, frozen = train_state.split_trainable(timing.state.params, timing.spec.trainable)
     n_train, n_frozen = lora.count_params(trainable), lora.count_params(frozen)
-    state_bytes = sum(x.nbytes for x in jax.tree.leaves(state))
-    host = _bench_train_gpu().make_batch(cfg.model, args.batch * n)
-    batch_sh = NamedSharding(mesh, sharding.batch_spec())
-    batch = {k: jax.make_array_from_process_local_data(batch_sh, v) for k, v in host.items()}
-    step = domain_step.jit_train_step(spec, mesh, state, batch)
-    t0 = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
-    compile_s = time.perf_counter() - t0
-    mem = compiled.memory_analysis()
+    state_bytes = sum(x.nbytes for x in jax.tree.leaves(timing.state))
+    mem = timing.compiled.memory_analysis()
     xla_bytes = (
         None
         if mem is None
@@ -127,16 +106,7 @@ def run_one(args: argparse.Namespace) -> dict:
         + mem.temp_size_in_bytes
         - mem.alias_size_in_bytes
     )
-    for _ in range(3):
-        state, metrics = compiled(state, batch)
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(args.iters):
-        t = time.perf_counter()
-        state, metrics = compiled(state, batch)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t)
-    ms = float(np.median(times) * 1e3)
+    ms = timing.median_ms
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     gib = 2**30

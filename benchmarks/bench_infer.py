@@ -19,50 +19,6 @@ import time
 import numpy as np
 
 
-def synthetic_stats(cfg, seed: int = 0):
-    """[domain, shared] z-score NormStats for ``cfg``'s state, actions and every tactile encoder."""
-    from ftp1_jax.data import normalize as norm_lib
-    from ftp1_jax.embodiment.schema import image_hwc
-
-    rng = np.random.default_rng(seed)
-    d = cfg.action_dim
-    params = {
-        "state": {"mean": rng.normal(0, 0.1, d).tolist(), "std": rng.uniform(0.5, 2, d).tolist()},
-        "actions": {"mean": rng.normal(0, 0.1, d).tolist(), "std": rng.uniform(0.5, 2, d).tolist()},
-        "tactile": {},
-    }
-    norm_dim = {"state": list(range(d)), "actions": list(range(d)), "tactile": {}}
-    data_dim = {"state": d, "actions": d, "tactile": {}}
-    for s in cfg.tactile_sensors:
-        if s.type == "binary":
-            params["tactile"][s.key], width = "ignore", s.shape[-1]
-        elif s.type == "image":
-            width = image_hwc(s.shape)[1] if len(s.shape) == 3 else s.shape[-1]
-            params["tactile"][s.key] = {
-                "mean": [0.0] * width,
-                "std": [0.5] * width,
-                "input_preprocess": "div255_mul2_minus1",
-            }
-        else:
-            width = s.shape[-1]
-            params["tactile"][s.key] = {
-                "mean": np.zeros(s.shape).tolist(),
-                "std": np.ones(s.shape).tolist(),
-            }
-        norm_dim["tactile"][s.key] = list(range(width))
-        data_dim["tactile"][s.key] = width
-    stats = norm_lib.NormStats.from_json(
-        {
-            "norm_type": "zscore",
-            "norm_time_dim": False,
-            "params": params,
-            "norm_dim": norm_dim,
-            "data_dim": data_dim,
-        }
-    )
-    return [stats, norm_lib.NormStats.empty()]
-
-
 def bench_observation(cfg, camera_size: int = 224, seed: int = 0) -> dict:
     """One raw observation: 224 px uint8 cameras, a group per tactile encoder, pre-tokenised prompt."""
     from ftp1_jax.embodiment.schema import image_hwc
@@ -146,12 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     from ftp1_jax.models.config import get_model_config
     from ftp1_jax.models.loading import create_model
     from ftp1_jax.policies.policy import Policy
+    from ftp1_jax.testing.fakes import synthetic_norm_stats
 
     cfg = get_model_config(a.model)
     t0 = time.perf_counter()
     model = create_model(cfg, seed=0)
     init_s = time.perf_counter() - t0
-    policy = Policy(model, synthetic_stats(cfg), domain="bench", num_steps=a.steps)
+    policy = Policy(model, synthetic_norm_stats(cfg), domain="bench", num_steps=a.steps)
     res = time_policy(policy, bench_observation(cfg), a.calls, a.warmup)
     res |= {
         "model": a.model,

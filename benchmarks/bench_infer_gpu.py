@@ -37,7 +37,6 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from bench_infer import bench_observation
-from bench_infer import synthetic_stats
 from bench_infer import time_policy
 from bench_sample_gpu import add_sampler_arguments
 from bench_sample_gpu import sampler_report
@@ -140,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     from flax import nnx
 
     from ftp1_jax.policies.policy import Policy
+    from ftp1_jax.testing.fakes import synthetic_norm_stats
     from ftp1_jax.tools.bench import mfu
     from ftp1_jax.tools.bench import tile_batch
     from ftp1_jax.tools.flops import model_flops
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     mem0 = dev.memory_stats() or {}
     policy = Policy(
         model,
-        synthetic_stats(cfg),
+        synthetic_norm_stats(cfg),
         domain="bench",
         num_steps=a.steps,
         unroll=a.unroll,

@@ -83,44 +83,6 @@ def random_state_on_device(cfg, param_dtype):
     return graphdef, state
 
 
-def make_observation(cfg, batch: int = 1):
-    """The benchmark's observation at ``batch`` (random values, every camera and tactile group present)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from ftp1_jax.models.observation import Observation
-    from ftp1_jax.models.observation import TactileGroup
-
-    rng = np.random.default_rng(0)
-    s = cfg.image_size
-    images = {k: jnp.asarray(rng.uniform(-1, 1, (batch, s, s, 3)), jnp.float32) for k in cfg.image_keys}
-    masks = {k: jnp.ones((batch,), bool) for k in cfg.image_keys}
-    tokens = jnp.asarray(rng.integers(3, 1000, (batch, cfg.token_len)), jnp.int32)
-    img, ft = cfg.tactile_sensors
-    groups = {
-        "right_tactile_gripper": TactileGroup(
-            img.key,
-            jnp.asarray(rng.standard_normal((batch, 2, *img.shape)), jnp.float32),
-            jnp.tile(jnp.asarray([[0, 1]], jnp.int32), (batch, 1)),
-            jnp.ones((batch,), bool),
-        ),
-        "right_tactile_ft": TactileGroup(
-            ft.key,
-            jnp.asarray(rng.standard_normal((batch, 1, 6)), jnp.float32),
-            jnp.full((batch, 1), 15, jnp.int32),
-            jnp.ones((batch,), bool),
-        ),
-    }
-    return Observation(
-        images=images,
-        image_masks=masks,
-        state=jnp.asarray(rng.standard_normal((batch, 1, cfg.action_dim)), jnp.float32),
-        tokenized_prompt=tokens,
-        tokenized_prompt_mask=jnp.ones(tokens.shape, bool),
-        tactile=groups,
-    )
-
-
 def parse_unroll(text: str) -> int | bool:
     """``--unroll``: a positive int, or ``full`` (True: the step loop fully unrolled)."""
     if text == "full":
@@ -227,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import jax.numpy as jnp
 
+    from ftp1_jax.testing.fakes import fake_obs
+
     cfg = build_config(args)
     device = jax.devices()[0]
     if args.tiny:  # numpy draws: no device init to compile (one jit of hundreds of draws is slow on a CPU)
@@ -243,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def make_inputs(b):
         noise = jax.random.normal(jax.random.key(1), (b, cfg.action_horizon, cfg.action_dim))
-        return make_observation(cfg, b), noise
+        return fake_obs(cfg, b), noise
 
     results = sampler_report(graphdef, state, make_inputs, args)
     print(

@@ -21,50 +21,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding
 
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.layer_stack import REMAT_POLICIES
+from ftp1_jax.testing.fakes import fake_batch
+from ftp1_jax.testing.timing import time_train_steps
 from ftp1_jax.tools.bench import BF16_DENSE_PEAK_TFLOPS
 from ftp1_jax.tools.bench import latency_stats
 from ftp1_jax.tools.bench import mfu
 from ftp1_jax.tools.bench import peak_memory_gib
 from ftp1_jax.tools.flops import model_flops
 from ftp1_jax.tools.flops import train_step_flops
-from ftp1_jax.training import domain_step
-from ftp1_jax.training import init as train_init
-from ftp1_jax.training import sharding
 from ftp1_jax.training.config import get_config
-
-
-def make_batch(model_cfg, rows: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """A trainer batch (docs/data.md, the trainer's form) with random contents."""
-    rng = np.random.default_rng(seed)
-    s = model_cfg.image_size
-    b = {
-        "state": rng.standard_normal((rows, 1, 120)).astype(np.float32),
-        "actions": rng.standard_normal((rows, model_cfg.action_horizon, 120)).astype(np.float32),
-        "action_mask": (rng.uniform(size=(rows, model_cfg.action_horizon, 120)) < 0.3).astype(np.float32),
-        "tokenized_prompt": rng.integers(3, 1000, (rows, model_cfg.token_len)).astype(np.int32),
-        "tokenized_prompt_mask": np.ones((rows, model_cfg.token_len), bool),
-        "domain_id": np.zeros(rows, np.int32),
-    }
-    for cam in model_cfg.image_keys:
-        b[f"images/{cam}"] = rng.integers(0, 256, (rows, s, s, 3), dtype=np.uint8)
-        b[f"image_masks/{cam}"] = np.ones(rows, bool)
-    img, ft = model_cfg.tactile_sensors
-    b[f"tactile/{img.key}"] = rng.standard_normal((rows, 1, 2, *img.shape)).astype(np.float32)
-    b[f"tactile_area/{img.key}"] = np.tile(np.array([[0, 1]], np.int32), (rows, 1))
-    b[f"tactile_present/{img.key}"] = np.ones(rows, bool)
-    b[f"tactile/{ft.key}"] = rng.standard_normal((rows, 1, 1, 6)).astype(np.float32)
-    b[f"tactile_area/{ft.key}"] = np.full((rows, 1), 15, np.int32)
-    b[f"tactile_present/{ft.key}"] = np.ones(rows, bool)
-    return b
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -110,30 +82,12 @@ def main(argv: list[str] | None = None) -> None:
         optimizer=dataclasses.replace(cfg.optimizer, mu_dtype=args.mu_dtype),
         sharding=dataclasses.replace(cfg.sharding, fsdp=n, compute_dtype=model_cfg.dtype),
     )
-    mesh = sharding.make_mesh(cfg.sharding)
-    t0 = time.perf_counter()
-    spec, state = train_init.create_state(model_cfg.create, cfg, mesh)
-    jax.block_until_ready(state)
-    init_s = time.perf_counter() - t0
-    host = make_batch(model_cfg, args.batch * n)
-    batch_sh = NamedSharding(mesh, sharding.batch_spec())
-    batch = {k: jax.make_array_from_process_local_data(batch_sh, v) for k, v in host.items()}
-    step = domain_step.jit_train_step(spec, mesh, state, batch)
-    t0 = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
-    compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
+    host = fake_batch(model_cfg, args.batch * n, mask_fraction=0.3)
+    timing = time_train_steps(cfg, host, warmup=args.warmup, iters=args.iters, model_factory=model_cfg.create)
+    init_s, compile_s, times, metrics = timing.init_s, timing.compile_s, timing.times, timing.metrics
+    cost = timing.compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
-    for _ in range(args.warmup):
-        state, metrics = compiled(state, batch)
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(args.iters):
-        t = time.perf_counter()
-        state, metrics = compiled(state, batch)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t)
     stats = latency_stats(times)
     med_s = stats["median_ms"] / 1e3
     rows = args.batch * n

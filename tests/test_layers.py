@@ -1,5 +1,5 @@
 """The layers are a contract: every import of ``src/ftp1_jax`` (module level and inside functions) runs one way,
-``shared`` -> ``embodiment`` -> ``models``/``data`` -> ``training``/``conversion`` -> ``policies``/``tools`` ->
+``shared`` -> ``embodiment`` -> ``models``/``data`` -> ``training``/``conversion`` -> ``policies``/``tools``/``testing`` ->
 ``serving`` -> ``sim``; packages of one layer are independent of each other; and no package has an import cycle
 among its modules. Imports under ``if TYPE_CHECKING:`` never run and are left out (as import-linter's
 ``exclude_type_checking_imports``). ``docs/architecture.md`` draws the same map."""
@@ -13,8 +13,8 @@ import pytest
 
 SRC = pathlib.Path(__file__).resolve().parents[1] / "src" / "ftp1_jax"
 # shared (file, config and array helpers) sits under embodiment (the sensor registry locates configs/ with it)
-LAYERS = (("shared",), ("embodiment",), ("models", "data"), ("training", "conversion"), ("policies", "tools"),
-          ("serving",), ("sim",))  # fmt: skip
+LAYERS = (("shared",), ("embodiment",), ("models", "data"), ("training", "conversion"),
+          ("policies", "tools", "testing"), ("serving",), ("sim",))  # fmt: skip
 LAYER_OF = {pkg: i for i, layer in enumerate(LAYERS) for pkg in layer}
 
 

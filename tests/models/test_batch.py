@@ -12,26 +12,12 @@ from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
 from ftp1_jax.models.observation import observation_from_batch
+from ftp1_jax.testing.fakes import fake_batch
 
 
-def _batch(cfg, rows=2, seed=0):
-    rng = np.random.default_rng(seed)
-    b = {
-        "state": rng.standard_normal((rows, 1, 120)).astype(np.float32),
-        "actions": rng.standard_normal((rows, cfg.action_horizon, 120)).astype(np.float32),
-        "action_mask": (rng.uniform(size=(rows, cfg.action_horizon, 120)) < 0.3).astype(np.float32),
-        "prompt": np.array(["pick up the cube.", "wipe the board."]),
-        "domain": np.array(["A", "A"]),
-    }
-    for cam in cfg.image_keys:
-        b[f"images/{cam}"] = rng.integers(0, 256, (rows, 40, 40, 3), dtype=np.uint8)
-        b[f"image_masks/{cam}"] = np.ones(rows, bool)
-    for s in cfg.tactile_sensors:
-        n = 2
-        b[f"tactile/{s.key}"] = rng.standard_normal((rows, 1, n, *s.shape)).astype(np.float32)
-        b[f"tactile_area/{s.key}"] = np.tile(np.array([[0, -1]], np.int32), (rows, 1))
-        b[f"tactile_present/{s.key}"] = np.ones(rows, bool)
-    return b
+def _batch(cfg):
+    """A raw trainer batch (prompt and domain strings), a third of the action dims supervised."""
+    return fake_batch(cfg, image_size=40, mask_fraction=0.3, tokenize=False)
 
 
 def test_tokenize_and_filter():

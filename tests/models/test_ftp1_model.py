@@ -13,40 +13,8 @@ from sampler_reference import sampler_variants
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
-from ftp1_jax.models.observation import Observation
-from ftp1_jax.models.observation import TactileGroup
+from ftp1_jax.testing.fakes import fake_obs
 from ftp1_jax.tools.param_count import count_params
-
-
-def make_obs(cfg, b=2, seed=0, tactile_scale=1.0, present=None):
-    rng = np.random.default_rng(seed)
-    s = cfg.image_size
-    images = {k: jnp.asarray(rng.uniform(-1, 1, (b, s, s, 3)), jnp.float32) for k in cfg.image_keys}
-    masks = {k: jnp.ones((b,), bool) for k in cfg.image_keys}
-    tok = jnp.asarray(rng.integers(3, cfg.vocab_size, (b, cfg.token_len)), jnp.int32)
-    areas = {"GelSightMini": [0, 1], "TinyTaxel": [2, 3], "WristFT6": [15], "Contact": [4 + 24]}
-    groups = {}
-    for sensor in cfg.tactile_sensors:
-        n = len(areas[sensor.sensor])
-        if sensor.type == "binary":
-            values = rng.integers(0, 2, (b, n, 1)).astype(np.float32)
-        else:
-            values = tactile_scale * rng.standard_normal((b, n, *sensor.shape)).astype(np.float32)
-        p = np.ones(b, bool) if present is None else np.asarray(present.get(sensor.sensor, [True] * b))
-        groups[sensor.sensor] = TactileGroup(
-            sensor.key,
-            jnp.asarray(values),
-            jnp.asarray(np.tile(areas[sensor.sensor], (b, 1)), jnp.int32),
-            jnp.asarray(p),
-        )
-    return Observation(
-        images=images,
-        image_masks=masks,
-        state=jnp.asarray(rng.standard_normal((b, 1, cfg.action_dim)), jnp.float32),
-        tokenized_prompt=tok,
-        tokenized_prompt_mask=jnp.ones(tok.shape, bool),
-        tactile=groups,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +44,7 @@ def test_layout_properties(ftp1):
     """Perturb suffix -> tactile and prefix unchanged; perturb tactile -> prefix unchanged, suffix changed."""
     model, cfg = ftp1
     f = jax.jit(lambda o, x, t: _all_outputs(model, o, x, t))
-    obs = make_obs(cfg)
+    obs = fake_obs(cfg)
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     t = jnp.full((2,), 0.4)
     (p0, t0, s0), pv, tv = f(obs, x, t)
@@ -86,7 +54,7 @@ def test_layout_properties(ftp1):
     np.testing.assert_array_equal(np.asarray(p1)[pv], np.asarray(p0)[pv])
     np.testing.assert_array_equal(np.asarray(t1)[tv], np.asarray(t0)[tv])
     assert float(jnp.abs(s1 - s0).max()) > 1e-4
-    obs2 = make_obs(cfg, tactile_scale=3.0)
+    obs2 = fake_obs(cfg, tactile_scale=3.0)
     (p2, t2, s2), _, _ = f(obs2, x, t)
     np.testing.assert_array_equal(np.asarray(p2)[pv], np.asarray(p0)[pv])
     assert float(jnp.abs(t2 - t0)[tv].max()) > 1e-4
@@ -95,7 +63,7 @@ def test_layout_properties(ftp1):
 
 def test_cached_equals_joint_and_sampler(ftp1):
     model, cfg = ftp1
-    obs = make_obs(cfg, seed=3)
+    obs = fake_obs(cfg, seed=3)
     x = jax.random.normal(jax.random.key(1), (2, cfg.action_horizon, cfg.action_dim))
     t = jnp.array([0.2, 0.9])
 
@@ -110,7 +78,7 @@ def test_cached_equals_joint_and_sampler(ftp1):
 
 def test_absent_sensor_group_does_not_reach_the_output(ftp1):
     model, cfg = ftp1
-    obs = make_obs(cfg, present={"TinyTaxel": [False, False]})
+    obs = fake_obs(cfg, present={"TinyTaxel": [False, False]})
     bad = dataclasses.replace(
         obs,
         tactile={
@@ -129,7 +97,7 @@ def test_absent_sensor_group_does_not_reach_the_output(ftp1):
 
 def test_masked_loss_counts_only_supervised_dims(ftp1):
     model, cfg = ftp1
-    obs = make_obs(cfg)
+    obs = fake_obs(cfg)
     actions = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
     mask = jnp.zeros_like(actions).at[..., :9].set(1.0).at[..., 44].set(1.0)
     rng = jax.random.key(1)
@@ -153,7 +121,7 @@ def test_masked_loss_counts_only_supervised_dims(ftp1):
 def test_baseline_variants_run(name):
     cfg = get_model_config(name)
     model = random_model(cfg)
-    obs = make_obs(cfg)
+    obs = fake_obs(cfg)
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     v = jax.jit(model.velocity_full)(obs, x, jnp.full((2,), 0.5))
     assert v.shape == x.shape and np.all(np.isfinite(np.asarray(v)))
@@ -191,7 +159,7 @@ def test_bfloat16_config_computes_the_tactile_path_in_bfloat16(ftp1):
     model32, cfg = ftp1
     cfg16 = cfg.replace(dtype="bfloat16")
     model16 = nnx.merge(nnx.graphdef(random_model(cfg16)), nnx.state(model32))  # same float32 parameters
-    obs = make_obs(cfg)
+    obs = fake_obs(cfg)
     tok16, valid16 = model16.embed_tactile(obs).tokens, model16.embed_tactile(obs).valid
     tok32 = model32.embed_tactile(obs).tokens
     assert model16.tactile.dtype == jnp.bfloat16 and tok16.dtype == jnp.bfloat16
@@ -204,7 +172,7 @@ def test_bfloat16_config_computes_the_tactile_path_in_bfloat16(ftp1):
 def test_sampler_precomputes_proprio_and_time_conditioning(ftp1):
     """FTP-1 (proprioception in the adaRMS condition): the precomputed sampler equals the per-step one of before."""
     model, cfg = ftp1
-    obs = make_obs(cfg, seed=3)
+    obs = fake_obs(cfg, seed=3)
     noise = jax.random.normal(jax.random.key(1), (2, cfg.action_horizon, cfg.action_dim))
     ref, pre, per_step, unrolled, _ = sampler_variants(model, obs, noise, 10)
     scale = float(np.abs(ref).max())
@@ -237,7 +205,7 @@ def test_bfloat16_action_step_has_one_float32_matmul(ftp1):
     _, cfg = ftp1
     cfg16 = cfg.replace(dtype="bfloat16")
     model = model_from_params(cfg16, random_params(cfg16), dtype=jnp.bfloat16)
-    obs = make_obs(cfg16)
+    obs = fake_obs(cfg16)
     x = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     cache, cached = jax.eval_shape(model.fill_cache, obs)
     mod = jax.eval_shape(lambda o: model.step_modulations(o, np.ones(10, np.float32)).index(0), obs)

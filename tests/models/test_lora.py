@@ -8,9 +8,6 @@ import pytest
 from flax import nnx
 
 from ftp1_jax.models import lora
-from ftp1_jax.models.batch import ByteTokenizer
-from ftp1_jax.models.batch import numeric_only
-from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import create_model
@@ -18,27 +15,10 @@ from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.loading import random_params
 from ftp1_jax.models.observation import observation_from_batch
 from ftp1_jax.shared import params_io
+from ftp1_jax.testing.fakes import fake_batch
 
 BASE = get_model_config("ftp1_debug")
 LORA = BASE.replace(lora=lora.LoRAConfig(rank=4, alpha=8.0, experts=("vlm", "tactile", "action")))
-
-
-def _batch(cfg: ModelConfig, rows: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    b = {
-        "state": rng.standard_normal((rows, 1, 120)).astype(np.float32),
-        "actions": rng.standard_normal((rows, cfg.action_horizon, 120)).astype(np.float32),
-        "action_mask": np.ones((rows, cfg.action_horizon, 120), np.float32),
-        "prompt": np.array(["pick up the cube.", "wipe the board."]),
-    }
-    for cam in cfg.image_keys:
-        b[f"images/{cam}"] = rng.integers(0, 256, (rows, 40, 40, 3), dtype=np.uint8)
-        b[f"image_masks/{cam}"] = np.ones(rows, bool)
-    for i, s in enumerate(cfg.tactile_sensors):  # two areas each, distinct slots per sensor
-        b[f"tactile/{s.key}"] = rng.standard_normal((rows, 1, 2, *s.shape)).astype(np.float32)
-        b[f"tactile_area/{s.key}"] = np.tile(np.array([[2 * i, 2 * i + 1]], np.int32), (rows, 1))
-        b[f"tactile_present/{s.key}"] = np.ones(rows, bool)
-    return numeric_only(tokenize_batch(b, ByteTokenizer(cfg.vocab_size, cfg.token_len)))
 
 
 @nnx.jit
@@ -50,7 +30,7 @@ def _velocity(model, batch):
 
 @pytest.fixture(scope="module")
 def batch():
-    return _batch(BASE)
+    return fake_batch(BASE, image_size=40)
 
 
 @pytest.fixture(scope="module")

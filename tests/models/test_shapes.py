@@ -13,41 +13,17 @@ from ftp1_jax.models import attention
 from ftp1_jax.models import gemma
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
-from ftp1_jax.models.observation import Observation
-from ftp1_jax.models.observation import TactileGroup
 from ftp1_jax.models.vla import masked_mse
 from ftp1_jax.shared import array_typing as at
+from ftp1_jax.testing.fakes import fake_obs
 
 B = 2
-AREAS = {"GelSightMini": [0, 1], "TinyTaxel": [2, 3], "WristFT6": [15], "Contact": [28]}
-
-
-def _obs(cfg, seed=0):
-    rng = np.random.default_rng(seed)
-    s = cfg.image_size
-    groups = {}
-    for sensor in cfg.tactile_sensors:  # ftp1_debug's sensors; none for pi0 / pi0.5
-        n = len(AREAS[sensor.sensor])
-        values = rng.standard_normal((B, n, *sensor.shape)).astype(np.float32)
-        if sensor.type == "binary":
-            values = (values > 0).astype(np.float32)
-        areas = jnp.asarray(np.tile(AREAS[sensor.sensor], (B, 1)), jnp.int32)
-        groups[sensor.sensor] = TactileGroup(sensor.key, jnp.asarray(values), areas, jnp.ones(B, bool))
-    state_shape = (B, 1, cfg.action_dim) if cfg.variant == "ftp1" else (B, cfg.action_dim)
-    return Observation(
-        images={k: jnp.asarray(rng.uniform(-1, 1, (B, s, s, 3)), jnp.float32) for k in cfg.image_keys},
-        image_masks={k: jnp.ones(B, bool) for k in cfg.image_keys},
-        state=jnp.asarray(rng.standard_normal(state_shape), jnp.float32),
-        tokenized_prompt=jnp.asarray(rng.integers(3, cfg.vocab_size, (B, cfg.token_len)), jnp.int32),
-        tokenized_prompt_mask=jnp.ones((B, cfg.token_len), bool),
-        tactile=groups,
-    )
 
 
 @pytest.fixture(scope="module", params=["pi05_debug", "pi0_debug", "ftp1_debug"])
 def model_cfg_obs(request):
     cfg = get_model_config(request.param)
-    return random_model(cfg, seed=1), cfg, _obs(cfg)
+    return random_model(cfg, seed=1), cfg, fake_obs(cfg, B)
 
 
 def test_checking_is_off_unless_switched_on():

@@ -14,26 +14,15 @@ from sampler_reference import sampler_variants
 from ftp1_jax.models import attention
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.models.loading import random_model
-from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.vla import euler_times
 from ftp1_jax.models.vla import masked_mse
+from ftp1_jax.testing.fakes import fake_obs
 
 
-def _obs(cfg, b=2, seed=0, prompt_len=(5, 3)):
-    rng = np.random.default_rng(seed)
-    s = cfg.image_size
-    images = {k: jnp.asarray(rng.uniform(-1, 1, (b, s, s, 3)), jnp.float32) for k in cfg.image_keys}
-    masks = {k: jnp.asarray([True, i == 0][:b]) for i, k in enumerate(cfg.image_keys)}
-    tokens = rng.integers(3, cfg.vocab_size, (b, cfg.token_len)).astype(np.int32)
-    mask = np.arange(cfg.token_len)[None] < np.asarray(prompt_len[:b])[:, None]
-    tokens = np.where(mask, tokens, 0)
-    return Observation(
-        images=images,
-        image_masks=masks,
-        state=jnp.asarray(rng.standard_normal((b, cfg.action_dim)), jnp.float32),
-        tokenized_prompt=jnp.asarray(tokens),
-        tokenized_prompt_mask=jnp.asarray(mask),
-    )
+def _obs(cfg, b=2, seed=0):
+    """Rows of prompts 5 and 3 tokens long; every camera but the first missing in row 1."""
+    missing = {k: [True, False] for k in cfg.image_keys[1:]}
+    return fake_obs(cfg, b, seed, prompt_lengths=(5, 3), camera_masks=missing)
 
 
 @pytest.fixture(scope="module", params=["pi05_debug", "pi0_debug"])

@@ -12,6 +12,7 @@ import pytest
 from ftp1_jax.policies.base import ArraySpec
 from ftp1_jax.policies.base import PolicyInputSpec
 from ftp1_jax.policies.base import StringSpec
+from ftp1_jax.serving.client import WebsocketClientPolicy
 from ftp1_jax.serving.server import ServerThread
 from ftp1_jax.serving.server import WebsocketPolicyServer
 
@@ -134,3 +135,39 @@ def obs_factory():
 def expected():
     """``expected_output(obs)``: the deterministic policy's answer computed in-process."""
     return expected_output
+
+
+@pytest.fixture
+def run_clients():
+    """``run(running, n_clients, worker, *, together=False, timeout_s=30.0) -> errors``: ``worker(client, c)`` on
+    one thread per client c, each with its own ``WebsocketClientPolicy`` of the server ``running`` (``together``:
+    they start their requests at once, behind a barrier); returns what the workers raised."""
+
+    def run(
+        running: ServerThread, n_clients: int, worker, *, together: bool = False, timeout_s: float = 30.0
+    ):
+        errors: list[BaseException] = []
+        start = threading.Barrier(n_clients) if together else None
+
+        def body(c: int) -> None:
+            try:
+                with WebsocketClientPolicy(
+                    "127.0.0.1", running.port, connect_timeout=5.0, request_timeout=10.0
+                ) as client:
+                    if start is not None:
+                        start.wait(5.0)
+                    worker(client, c)
+            except BaseException as exc:
+                errors.append(exc)
+
+        threads = [threading.Thread(target=body, args=(c,)) for c in range(n_clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout_s)
+        alive = [i for i, t in enumerate(threads) if t.is_alive()]
+        if alive:
+            errors.append(TimeoutError(f"clients {alive} still running after {timeout_s} s"))
+        return errors
+
+    return run

@@ -99,27 +99,18 @@ def test_policy_exception_is_reported_and_the_server_stays_up(server, obs_factor
         assert_same_output(client.infer(obs), expected(obs))
 
 
-def test_burst_of_concurrent_clients_all_complete_correctly(server, policy, obs_factory, expected) -> None:
+def test_burst_of_concurrent_clients_all_complete_correctly(
+    server, policy, obs_factory, expected, run_clients
+) -> None:
     n_clients, n_requests = 4, 10
     policy.delay_s = 0.002  # make overlapping requests likely, so re-entrancy would show
     results: dict[tuple[int, int], dict] = {}
-    errors: list[BaseException] = []
-    start = threading.Barrier(n_clients)
 
-    def worker(c: int) -> None:
-        try:
-            with client_for(server) as client:
-                start.wait(5.0)
-                for r in range(n_requests):
-                    results[c, r] = client.infer(obs_factory(100 * c + r))
-        except BaseException as exc:
-            errors.append(exc)
+    def worker(client, c: int) -> None:
+        for r in range(n_requests):
+            results[c, r] = client.infer(obs_factory(100 * c + r))
 
-    threads = [threading.Thread(target=worker, args=(c,)) for c in range(n_clients)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(30.0)
+    errors = run_clients(server, n_clients, worker, together=True)
     assert not errors, errors
     assert len(results) == n_clients * n_requests
     for (c, r), reply in results.items():

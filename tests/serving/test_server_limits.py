@@ -248,36 +248,27 @@ def test_script_limits_frame_size_and_memory_stays_flat() -> None:
 
 
 @pytest.mark.slow
-def test_soak_four_clients_five_thousand_requests() -> None:
+def test_soak_four_clients_five_thousand_requests(run_clients) -> None:
     n_clients, total = 4, 5000
     per_client = total // n_clients
     policy = echo_policy(dim=16, horizon=4)
     latencies: list[list[float]] = [[] for _ in range(n_clients)]
-    errors: list[BaseException] = []
     with ServerThread(WebsocketPolicyServer(policy, port=0)) as running:
         with client_for(running) as warm:
             for i in range(200):
                 warm.infer({"state": np.full(16, i, np.float32)})
         before = _rss_bytes(os.getpid())
 
-        def worker(c: int) -> None:
-            try:
-                with client_for(running) as client:
-                    for r in range(per_client):
-                        state = np.full(16, c * per_client + r, np.float32)
-                        t0 = time.perf_counter()
-                        reply = client.infer({"state": state})
-                        latencies[c].append(time.perf_counter() - t0)
-                        if not np.array_equal(reply["actions"], np.tile(state, (4, 1))):
-                            raise AssertionError(f"client {c} request {r}: wrong actions")
-            except BaseException as exc:
-                errors.append(exc)
+        def worker(client, c: int) -> None:
+            for r in range(per_client):
+                state = np.full(16, c * per_client + r, np.float32)
+                t0 = time.perf_counter()
+                reply = client.infer({"state": state})
+                latencies[c].append(time.perf_counter() - t0)
+                if not np.array_equal(reply["actions"], np.tile(state, (4, 1))):
+                    raise AssertionError(f"client {c} request {r}: wrong actions")
 
-        threads = [threading.Thread(target=worker, args=(c,)) for c in range(n_clients)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(120.0)
+        errors = run_clients(running, n_clients, worker, timeout_s=120.0)
         growth = _rss_bytes(os.getpid()) - before
     assert not errors, errors[:3]
     lat = np.concatenate([np.asarray(x) for x in latencies]) * 1000.0

@@ -1,4 +1,4 @@
-"""Make the toy model/data helper (toy_model.py) importable from the tests in this folder."""
+"""Make the crash-and-resume driver (toy_run_driver.py) importable from the tests in this folder."""
 
 import pathlib
 import sys

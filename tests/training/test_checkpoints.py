@@ -7,9 +7,9 @@ import json
 import jax
 import numpy as np
 import pytest
-from toy_model import ToyDataConfig
-from toy_model import ToyModelConfig
 
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyModelConfig
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import init as _init

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from toy_model import ToyDataConfig
-from toy_model import ToyModelConfig
 
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyModelConfig
 from ftp1_jax.training import config as _config
 
 SECTIONS = {"model": ToyModelConfig, "data": ToyDataConfig}

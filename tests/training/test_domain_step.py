@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from toy_model import ToyDataConfig
-from toy_model import ToyIterator
-from toy_model import ToyModelConfig
 
 from ftp1_jax.shared import params_io
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyIterator
+from ftp1_jax.testing.toy_model import ToyModelConfig
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step as _domain_step
 from ftp1_jax.training import init as _init

@@ -13,12 +13,10 @@ from jax.sharding import NamedSharding
 
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models import lora
-from ftp1_jax.models.batch import ByteTokenizer
 from ftp1_jax.models.batch import check_batch_fits_model
-from ftp1_jax.models.batch import numeric_only
-from ftp1_jax.models.batch import tokenize_batch
 from ftp1_jax.models.config import get_model_config
 from ftp1_jax.shared import params_io
+from ftp1_jax.testing.fakes import fake_batch
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step
 from ftp1_jax.training import init as train_init
@@ -28,25 +26,6 @@ MODEL = get_model_config("ftp1_debug").replace(
     lora=lora.LoRAConfig(rank=4, experts=("vlm", "action")), max_token_len=8
 )
 TRAINABLE = ("^tactile/encoders/", "^llm/(.*_norm|final_norms/[^/]+)/scale$")
-
-
-def _batch(cfg, rows: int = 2, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    b = {
-        "state": rng.standard_normal((rows, 1, 120)).astype(np.float32),
-        "actions": rng.standard_normal((rows, cfg.action_horizon, 120)).astype(np.float32),
-        "action_mask": np.ones((rows, cfg.action_horizon, 120), np.float32),
-        "prompt": np.array(["pick up the cube."] * rows),
-        "domain_id": np.zeros(rows, np.int32),
-    }
-    for cam in cfg.image_keys:
-        b[f"images/{cam}"] = rng.integers(0, 256, (rows, 40, 40, 3), dtype=np.uint8)
-        b[f"image_masks/{cam}"] = np.ones(rows, bool)
-    for i, s in enumerate(cfg.tactile_sensors):  # two areas each, distinct slots per sensor
-        b[f"tactile/{s.key}"] = rng.standard_normal((rows, 1, 2, *s.shape)).astype(np.float32)
-        b[f"tactile_area/{s.key}"] = np.tile(np.array([[2 * i, 2 * i + 1]], np.int32), (rows, 1))
-        b[f"tactile_present/{s.key}"] = np.ones(rows, bool)
-    return numeric_only(tokenize_batch(b, ByteTokenizer(cfg.vocab_size, cfg.token_len)))
 
 
 def test_trainable_mask_selects_adapters_and_patterns_and_freeze_wins():
@@ -91,7 +70,7 @@ def lora_step():
     )
     mesh = sharding.make_mesh(cfg.sharding, devices=jax.devices()[:1])
     spec, state = train_init.create_state(_live_model, cfg, mesh)
-    host = _batch(MODEL)
+    host = fake_batch(MODEL, image_size=40)
     batch_sh = NamedSharding(mesh, sharding.batch_spec())
     batch = {k: jax.device_put(v, batch_sh) for k, v in host.items()}
     before = {p: np.asarray(v) for p, v in params_io.flatten(state.params, sep="/").items()}
@@ -136,7 +115,7 @@ def test_gradients_reach_every_adapter(lora_step):
 
 def test_batch_check_names_layout_and_sensor_mismatches():
     cfg = MODEL.without_lora()
-    good = _batch(cfg)
+    good = fake_batch(cfg, image_size=40)
     check_batch_fits_model(good, cfg)
     with pytest.raises(
         ValueError, match=r"wrong action layout: the data's actions are 120-D .* model.action_dim is 32"

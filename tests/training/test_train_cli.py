@@ -42,11 +42,14 @@ def _script():
 
 @pytest.fixture
 def toy_sections(monkeypatch):
-    """The script's default sections become the toy model and data of toy_model.py."""
+    """The script's default sections become the toy model and data of ``ftp1_jax.testing.toy_model``."""
     monkeypatch.setattr(
         _config,
         "SECTION_TYPES",
-        {"model": "toy_model:ToyModelConfig", "data": "toy_model:ToyDataConfig"},
+        {
+            "model": "ftp1_jax.testing.toy_model:ToyModelConfig",
+            "data": "ftp1_jax.testing.toy_model:ToyDataConfig",
+        },
     )
 
 

@@ -11,11 +11,11 @@ import sys
 import jax
 import numpy as np
 import pytest
-from toy_model import ToyDataConfig
-from toy_model import ToyIterator
-from toy_model import ToyModelConfig
 
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyIterator
+from ftp1_jax.testing.toy_model import ToyModelConfig
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step as _domain_step

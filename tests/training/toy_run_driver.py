@@ -20,11 +20,9 @@ import shutil
 import sys
 import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-
-from toy_model import ToyDataConfig
-from toy_model import ToyIterator
-from toy_model import ToyModelConfig
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyIterator
+from ftp1_jax.testing.toy_model import ToyModelConfig
 
 TOTAL_STEPS = 6
 MODEL = ToyModelConfig(action_dim=7, action_horizon=3, width=16)

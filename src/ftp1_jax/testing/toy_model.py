@@ -1,5 +1,6 @@
-"""Test helpers: a toy NNX model with FTP-1's training interface, its config, and a toy one-domain-per-device
-batch iterator with JSON-able state. Sizes are tiny; targets are a fixed function of the inputs, so loss falls.
+"""A toy NNX model with FTP-1's training interface, its config, and a toy one-domain-per-device batch iterator
+with JSON-able state (the training tests and ``benchmarks/bench_domain_step.py``). Sizes are tiny; targets are a
+fixed function of the inputs, so loss falls.
 """
 
 from __future__ import annotations
