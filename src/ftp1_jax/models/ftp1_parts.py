@@ -32,16 +32,19 @@ def bank_config(cfg) -> tactile_lib.TactileBankConfig:
     )
 
 
-def init_tactile_parts(model: nnx.Module, rngs: nnx.Rngs) -> None:
-    """Attach ``tactile`` (encoder bank), ``state_encoder`` and, for tactile_vla, ``tactile_to_vlm`` to ``model``."""
-    cfg = model.cfg
+def build_tactile_parts(cfg, rngs: nnx.Rngs) -> dict[str, nnx.Module]:
+    """The VLA's tactile submodules, in creation order: ``tactile`` (encoder bank), ``state_encoder`` and, for
+    tactile_vla, ``tactile_to_vlm``. The VLA assigns them itself (their parameter paths are these names)."""
     # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
-    model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
-    model.state_encoder = StateEncoder(
+    parts: dict[str, nnx.Module] = {
+        "tactile": tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
+    }
+    parts["state_encoder"] = StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
     if cfg.variant == "tactile_vla":
-        model.tactile_to_vlm = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
+        parts["tactile_to_vlm"] = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
+    return parts
 
 
 def tactile_tokens(model: nnx.Module, obs) -> tuple[jax.Array, jax.Array]:

@@ -99,7 +99,11 @@ class VLA(nnx.Module):
         """Tactile encoders and proprioception (FTP-1 / Tactile-VLA); see ``ftp1_parts.py``."""
         if not self.cfg.has_tactile:
             return
-        ftp1_parts.init_tactile_parts(self, rngs)
+        parts = ftp1_parts.build_tactile_parts(self.cfg, rngs)
+        self.tactile = parts["tactile"]
+        self.state_encoder = parts["state_encoder"]
+        if "tactile_to_vlm" in parts:
+            self.tactile_to_vlm = parts["tactile_to_vlm"]
 
     # --- layout ----------------------------------------------------------------------------------------------------
     @property
