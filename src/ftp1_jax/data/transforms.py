@@ -20,7 +20,7 @@ settings both sides read from the training config, so serving cannot drift from 
    encoder's own per-area image shape);
 4. ``Normalize``: FTP-1 normalisation of state, actions and tactile with the domain's stats (per-domain, then
    shared). With ``images_on_device`` image-type tactile stays uint8 and gets ``tactile_affine/<group>``
-   (2, C) and ``tactile_clip/<group>``; the jitted step applies them (``models/batch.py``), in training and
+   (2, C) and ``tactile_clip/<group>``; the jitted step applies them (``models/observation.py``), in training and
    serving alike;
 5. outputs: ``Unnormalize`` of ``actions`` (shared inverse, then per-domain), float64.
 """
@@ -181,7 +181,7 @@ class Normalize:
 
     ``images_on_device``: image-type groups stay as they are (uint8) and get ``tactile_affine/<group>``
     (2, C) float32 [scale; offset] and ``tactile_clip/<group>`` float32, so that the jitted step computes
-    ``clip(x * scale + offset, -clip, clip)`` (``models.batch.normalize_tactile_on_device``; equal to the host
+    ``clip(x * scale + offset, -clip, clip)`` (``models.observation.normalize_tactile_on_device``; equal to the host
     normalisation within float32 rounding).
     """
 

@@ -19,41 +19,35 @@ PROPRIO_LN_EPS = 1e-5
 
 
 def bank_config(cfg) -> tactile_lib.TactileBankConfig:
-    """The tactile bank geometry of a ModelConfig (encoders from ``cfg.tactile_sensors``, T3 sizes from ``cfg.t3``;
-    the trunk's heads / MLP width are ``trunk_num_heads`` / ``trunk_mlp_dim`` when given, else the encoder's)."""
-    t3 = cfg.t3
+    """The tactile bank geometry of a ModelConfig (encoders from ``cfg.tactile_sensors``, T3 sizes from
+    ``cfg.t3_encoder`` / ``cfg.t3_trunk``)."""
     return tactile_lib.TactileBankConfig(
         token_dim=cfg.tactile_width,
         specs=unique_sensors(cfg.tactile_sensors),
         fourier_dim=cfg.fourier_dim,
-        patch_size=t3["patch"],
-        image_encoder=tactile_lib.ViTGeometry(
-            t3["width"], t3["encoder_depth"], t3["num_heads"], t3["mlp_dim"]
-        ),
-        trunk=tactile_lib.ViTGeometry(
-            t3["width"],
-            t3["trunk_depth"],
-            t3.get("trunk_num_heads", t3["num_heads"]),
-            t3.get("trunk_mlp_dim", t3["mlp_dim"]),
-        ),
+        patch_size=cfg.t3["patch"],
+        image_encoder=cfg.t3_encoder,
+        trunk=cfg.t3_trunk,
         shared_trunk=bool(cfg.tactile_shared_trunk),
     )
 
 
-def init_tactile_parts(model: nnx.Module, rngs: nnx.Rngs) -> None:
-    """Attach ``tactile`` (encoder bank), ``state_encoder`` and, for tactile_vla, ``tactile_to_vlm`` to ``model``."""
-    cfg = model.cfg
+def build_tactile_parts(cfg, rngs: nnx.Rngs) -> dict[str, nnx.Module]:
+    """The VLA's tactile submodules, in creation order: ``tactile`` (encoder bank), ``state_encoder`` and, for
+    tactile_vla, ``tactile_to_vlm``. The VLA assigns them itself (their parameter paths are these names)."""
     # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
-    model.tactile = tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
-    init_state_encoder(model, rngs)
+    parts: dict[str, nnx.Module] = {
+        "tactile": tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
+    }
+    parts["state_encoder"] = build_state_encoder(cfg, rngs)
     if cfg.variant == "tactile_vla":
-        model.tactile_to_vlm = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
+        parts["tactile_to_vlm"] = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
+    return parts
 
 
-def init_state_encoder(model: nnx.Module, rngs: nnx.Rngs) -> None:
-    """Attach ``state_encoder`` (FTP-1's Fourier state MLP feeding the adaRMS condition) to ``model``."""
-    cfg = model.cfg
-    model.state_encoder = StateEncoder(
+def build_state_encoder(cfg, rngs: nnx.Rngs) -> StateEncoder:
+    """FTP-1's Fourier state MLP feeding the adaRMS condition (also a pi05 model's with ``adarms_state_input``)."""
+    return StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
 
