@@ -10,7 +10,6 @@ import logging
 import numpy as np
 import pytest
 
-from ftp1_jax.data import sensors as sensor_registry
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
@@ -18,6 +17,7 @@ from ftp1_jax.data.generate import synthetic_episode
 from ftp1_jax.data.norm_stats import compute_norm_stats
 from ftp1_jax.data.sample import reset_sensor_warnings
 from ftp1_jax.data.zarr_io import ZarrEpisodeWriter
+from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.tools import parity
 
@@ -164,8 +164,8 @@ def test_strict_sensors_turns_both_cases_into_errors(dataset, tmp_path):
 def test_training_loader_keeps_every_tokenizer_key_apart(dataset, caplog):
     """The trainer's batches key tactile data by tokenizer key: PaxiniGen3 at (3, 3, 3) and at (10, 10, 3) and the
     unregistered PaXiniGen3 at (3, 3, 3) are three encoders' inputs."""
+    from ftp1_jax.data.loader import StackedBatchIterator
     from ftp1_jax.data.pipeline import make_domain_batch_iterator
-    from ftp1_jax.data.trainer_batch import StackedBatchIterator
 
     root, _, data_cfg = dataset
     cfg = DataConfig(**{**data_cfg.__dict__, "norm_stats_dir": str(root / "assets" / "ftp1" / REPO)})

@@ -34,6 +34,7 @@ from ftp1_jax.sim import oracle
 from ftp1_jax.sim import rollout
 from ftp1_jax.sim import tactile
 from ftp1_jax.sim import tasks
+from ftp1_jax.sim import train_eval
 
 B = 4
 TASK = "lift_can"
@@ -114,7 +115,7 @@ def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_e
 def _toy_cfg():
     """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five)."""
     sensors = tuple(
-        TactileSensor(n, tactile.SENSOR_TYPES[n], tuple(s))
+        TactileSensor(n, tactile.sensor_type(n), tuple(s))
         for n, s in (
             ("SimGelSight", (224, 224, 3)),
             ("SimOptical2", (224, 224, 3)),
@@ -202,7 +203,7 @@ def trained_run(demos, tmp_path_factory):
     )  # fmt: skip
     compute_norm_stats(data_cfg, tmp_path / "stats")
     cfg = dataclasses.replace(cfg, data=data_cfg, model=_toy_cfg())
-    return train.main(cfg), tmp_path / "run"
+    return train.main(cfg, evaluator_factory=train_eval.SimEvaluator), tmp_path / "run"
 
 
 def test_training_writes_the_learning_curve(trained_run):

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ftp1_jax.data import sensors as sensor_registry
+from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.lerobot_format import LeRobotDataset
 from ftp1_jax.data.zarr_io import CAMERA_KEYS

@@ -1,4 +1,4 @@
-"""The trainer's batch form: one dict per step with rows [i*B, (i+1)*B) for local device i (one domain each).
+"""The trainer's batch form (no Grain: the policy builds its one example with it too): one dict per step with rows [i*B, (i+1)*B) for local device i (one domain each).
 
 Device batches of different domains have different tactile groups and cameras, so they are merged over a
 **schema** fixed up front (from sample 0 of every entry): tactile arrays are keyed by tokenizer key
@@ -20,14 +20,12 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
 from ftp1_jax.data.errors import DataError
-from ftp1_jax.data.pipeline import DomainBatchIterator
-from ftp1_jax.data.pipeline import collate
 from ftp1_jax.embodiment.schema import TactileSensor
+from ftp1_jax.embodiment.schema import sensor_of
 
 # Passed through as they are, where the device batches have them (the policy's one example has no actions).
 _PASS = (
@@ -57,19 +55,13 @@ class TactileSlot:
     on_device: bool
 
 
-def _sensor_of(sample: dict, name: str) -> TactileSensor:
-    """The sensor of group ``name`` of one sample (values (T, N, *shape))."""
-    shape = sample[f"tactile/{name}"].shape[2:]
-    return TactileSensor(str(sample[f"tactile_sensor/{name}"]), str(sample[f"tactile_type/{name}"]), shape)
-
-
 def _groups_by_key(sample: dict) -> dict[str, list[str]]:
     """{tokenizer key: [group names]} of one sample (right hand first, then sorted names)."""
     out: dict[str, list[str]] = {}
     names = sorted(k.split("/", 1)[1] for k in sample if k.startswith("tactile/"))
     names.sort(key=lambda n: (not n.startswith("right_"), n))
     for n in names:
-        out.setdefault(_sensor_of(sample, n).key, []).append(n)
+        out.setdefault(sensor_of(sample, n).key, []).append(n)
     return out
 
 
@@ -83,7 +75,7 @@ def build_schema(
         for key, names in _groups_by_key(s).items():
             arrs = [s[f"tactile/{n}"] for n in names]
             slot = TactileSlot(
-                _sensor_of(s, names[0]),
+                sensor_of(s, names[0]),
                 arrs[0].shape[0],
                 sum(a.shape[1] for a in arrs),
                 str(arrs[0].dtype),
@@ -147,6 +139,27 @@ def stack_device_batches(
     return {k: np.concatenate(v, axis=0) for k, v in out.items()}
 
 
+def collate(samples: Sequence[dict], *, where: str = "") -> dict[str, np.ndarray]:
+    """Stack one-domain samples on a new axis 0 (strings become ``<U`` arrays); key sets must agree."""
+    keys = list(samples[0])
+    for s in samples[1:]:
+        if set(s) != set(keys):
+            diff = sorted(set(s) ^ set(keys))
+            raise DataError(f"samples of one batch have different keys ({diff}); {where}")
+    out: dict[str, np.ndarray] = {}
+    for k in keys:
+        vals = [s[k] for s in samples]
+        if isinstance(vals[0], str):
+            out[k] = np.asarray(vals, dtype=str)
+        else:
+            try:
+                out[k] = np.stack([np.asarray(v) for v in vals])
+            except ValueError as err:
+                shapes = sorted({np.shape(v) for v in vals})
+                raise DataError(f"cannot batch {k!r}: shapes {shapes}; {where}") from err
+    return out
+
+
 def example_batch(
     sample: dict, image_keys: Sequence[str], camera_size: Sequence[int]
 ) -> dict[str, np.ndarray]:
@@ -158,37 +171,3 @@ def example_batch(
             batch[f"images/{key}"] = np.zeros((1, *camera_size, 3), np.uint8)
             batch[f"image_masks/{key}"] = np.zeros((1,), bool)
     return batch
-
-
-class StackedBatchIterator:
-    """The trainer's ``BatchIterator``: ``next`` gives one stacked dict per step (module docstring)."""
-
-    def __init__(self, inner: DomainBatchIterator):
-        self.inner = inner
-        self.tactile, self.cams = build_schema([s[0] for s in inner.sources])
-        self.domain_names = [s.domain.name for s in inner.sources]
-
-    def __iter__(self) -> StackedBatchIterator:
-        return self
-
-    def __next__(self) -> dict[str, np.ndarray]:
-        return stack_device_batches(next(self.inner), self.tactile, self.cams)
-
-    @property
-    def skipped_samples(self) -> int:
-        """Samples the inner iterator left out under ``on_bad_sample="skip"`` (logged by the trainer)."""
-        return self.inner.skipped_samples
-
-    def get_state(self) -> dict[str, Any]:
-        return self.inner.get_state()
-
-    def set_state(self, state: dict[str, Any]) -> None:
-        self.inner.set_state(state)
-
-    def norm_stats(self) -> dict[str, Any]:
-        """{norm_domain: [per-domain stats JSON, shared stats JSON]} (FTP-1 format), for checkpoints/exports."""
-        out: dict[str, Any] = {}
-        for s in self.inner.sources:
-            if s.stats is not None:
-                out.setdefault(s.domain.norm_domain, [x.to_json() for x in s.stats])
-        return out
