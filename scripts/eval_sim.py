@@ -4,6 +4,7 @@
     python scripts/eval_sim.py --policy expert --task insert_hole --episodes 100
     python scripts/eval_sim.py --policy random --task lift_can --episodes 100
     python scripts/eval_sim.py --checkpoint DIR --task insert_hole --episodes 50 --video out/strip.png
+    python scripts/eval_sim.py --policy expert --task lift_can --episodes 1 --video out/lift_can.mp4
     python scripts/eval_sim.py --checkpoint DIR --task all --episodes 100     # every task, one call
 
 Environments run batched (``--batch-size`` at a time, vmapped physics and cameras; a trained policy is asked
@@ -34,7 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--tactile-size", type=int, default=32)
     p.add_argument("--replan-every", type=int, default=8, help="chunk rows executed per policy query")
-    p.add_argument("--video", default=None, help="save a frame strip (PNG) of the first episode here")
+    p.add_argument(
+        "--video",
+        default=None,
+        help="save the first episode here: a frame strip (.png) or a video of every control step (.mp4)",
+    )
     p.add_argument("--calibration", default=None, help="JSON per-sensor gain/offset/noise_std overrides")
     p.add_argument("--cache-dir", default=os.environ.get("FTP1_JAX_CACHE_DIR", ".jax_cache"))
     a = p.parse_args(argv)
@@ -78,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     env = api.make_env(sensors, a.tactile_size, a.image_size, calibration)
     results = []
     for task, policy in policies.items():
-        strip = video.FrameStrip(sensors, every=5) if a.video else None
+        strip = video.make_recorder(a.video, sensors) if a.video else None
         out = api.evaluate(
             policy,
             task,
@@ -106,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         if strip is not None:
             path = a.video if len(policies) == 1 else _per_task(a.video, task)
             out["video"] = strip.save(path)
-            print(f"frame strip saved to {out['video']}")
+            print(f"video saved to {out['video']}")
         results.append(out)
     if len(results) == 1:
         print(json.dumps(results[0]))

@@ -284,3 +284,29 @@ def test_frame_strip(tmp_path):
 
     img = imagecodecs.png_decode(pathlib.Path(path).read_bytes())
     assert img.shape == (3 * 8, 6 * 8, 3) and img[0, 0, 0] == 100
+
+
+def test_frame_video_is_an_mp4_of_every_step(tmp_path):
+    import av
+
+    rec = video.make_recorder(tmp_path / "v.mp4", ("SimGelSight", "SimWristFT"))
+    assert isinstance(rec, video.FrameVideo)
+    rng = np.random.default_rng(0)
+    frames = []
+    for t in range(6):
+        level = 40 * t  # a flat grey that changes every step: survives H.264 within a few levels
+        cams = {
+            c: np.full((1, 7, 7, 3), level, np.uint8) for c in ("camera_main_rgb", "right_wrist_camera_rgb")
+        }
+        sens = {"SimGelSight": rng.integers(0, 255, (1, 2, 7, 7, 3)).astype(np.uint8)}
+        rec(t, cams, sens)
+        frames.append(level)
+    path = rec.save(tmp_path / "v.mp4")
+    with av.open(path) as container:
+        decoded = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    # 4 tiles of 7 px, scaled 4x: 28 x 112, even already; one frame per control step
+    assert len(decoded) == 6 and decoded[0].shape == (28, 112, 3)
+    for img, level in zip(decoded, frames):
+        assert abs(float(img[2:26, 2:54].mean()) - level) < 4  # the two camera tiles
+    with pytest.raises(ValueError, match=r"expected a \.mp4 \(video\) or \.png"):
+        video.make_recorder(tmp_path / "v.gif", ("SimWristFT",))
