@@ -298,7 +298,9 @@ def job_stats(a: dict) -> dict:
     return {"stats": a["out"]}
 
 
-def _evaluate(export, tasks, sensor, common, backend, policy_name) -> tuple[dict, float]:
+def _evaluate(export, tasks, sensor, common, backend, policy_name, video_prefix="") -> tuple[dict, float]:
+    """Closed-loop success per task; with ``video_prefix``, the first episode of each task is also saved as
+    ``<video_prefix>_<task>.mp4`` (cameras beside the tactile images)."""
     from ftp1_jax import sim
     from ftp1_jax.sim import api
 
@@ -308,6 +310,11 @@ def _evaluate(export, tasks, sensor, common, backend, policy_name) -> tuple[dict
     out = {}
     for task in tasks:
         policy = sim.load_checkpoint_policy(export, task, sensors) if export else policy_name
+        recorder = None
+        if video_prefix:  # PyAV and imagecodecs are needed only here
+            from ftp1_jax.sim import video
+
+            recorder = video.FrameVideo(sensors)
         res = api.evaluate(
             policy,
             task,
@@ -319,11 +326,14 @@ def _evaluate(export, tasks, sensor, common, backend, policy_name) -> tuple[dict
             batch_size=min(common["eval_batch"], common["eval_episodes"]),
             sim=env,
             policy_name=policy_name,
+            frame_hook=recorder,
         )
         out[task] = {
             k: res[k]
             for k in ("successes", "episodes", "success_rate", "ci95", "failure_reasons", "mean_length")
         }
+        if recorder is not None:
+            out[task]["video"] = pathlib.Path(recorder.save(f"{video_prefix}_{task}.mp4")).name
         log.info("%s %s: %d/%d", policy_name, task, res["successes"], res["episodes"])
     return out, time.time() - t0
 
@@ -407,7 +417,9 @@ def job_train(a: dict) -> dict:
         os.replace(pack.with_suffix(".tmp"), pack)
         out["export_tar"] = pack.name
     if a["evaluate"]:
-        per_task, eval_s = _evaluate(export, a["tasks"], a["sensor"], a["common"], a["backend"], "trained")
+        per_task, eval_s = _evaluate(
+            export, a["tasks"], a["sensor"], a["common"], a["backend"], "trained", a.get("video_prefix", "")
+        )
         out.update(
             tasks=per_task,
             mean_success_rate=round(_mean_rate(per_task), 4),
@@ -609,6 +621,9 @@ def build_jobs(study: Study, ids: list[str], a: argparse.Namespace) -> list[Job]
                 "jobs": a.jobs,
                 "commit": commit,
                 "pack_to": str(exports / f"{r.name}.tar") if (needed_by_export or not r.evaluate) else "",
+                "video_prefix": str(results / "videos" / rid)
+                if any(fnmatch.fnmatch(rid, g) for g in a.videos)
+                else "",
                 "result": str(results / f"{rid}.json"),
             },
             deps=tuple(deps),
@@ -762,6 +777,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--set", action="append", default=[], help="training config override KEY=VALUE for every run"
+    )
+    p.add_argument(
+        "--videos",
+        action="append",
+        default=[],
+        help="run-id glob whose evaluation also saves the first episode of each task as an MP4 (repeatable)",
     )
     p.add_argument("--summary", type=pathlib.Path, default=None, help="write the schedule summary JSON here")
     a = p.parse_args(argv)
