@@ -88,7 +88,7 @@ def test_sim_research_end_to_end(tmp_path, single_device_xla_flags):
     env = {**os.environ, "XLA_FLAGS": single_device_xla_flags, "PYTHONPATH": str(REPO / "src")}
     common = [f"--spec={spec}", f"--results={results}", f"--work={work}"]
 
-    proc = _driver(["run", *common, *SETTINGS], env)
+    proc = _driver(["run", *common, *SETTINGS, "--videos=arm__*"], env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads(proc.stdout[proc.stdout.index("{") :])
     assert summary["failed_or_skipped"] == []
@@ -107,6 +107,13 @@ def test_sim_research_end_to_end(tmp_path, single_device_xla_flags):
     lift = arm["tasks"]["lift_can"]
     assert lift["episodes"] == 2 and 0 <= lift["successes"] <= 2
     assert arm["mean_success_rate"] == pytest.approx(lift["success_rate"])
+    # the first episode as a video: one frame per control step of that episode
+    assert lift["video"] == "arm__seed3_lift_can.mp4"
+    import av
+
+    with av.open(str(results / "videos" / lift["video"])) as container:
+        n_frames = sum(1 for _ in container.decode(video=0))
+    assert n_frames >= 1
     # the scripted expert solves the task on the evaluation seeds (docs/sim.md: 100/100 over 100 seeds)
     assert base["tasks"]["lift_can"]["successes"] == 2 and base["policy"] == "expert"
     # the arm really started from the pretraining export: its log says the tactile parts came from it
