@@ -113,7 +113,7 @@ def test_sim_research_end_to_end(tmp_path, single_device_xla_flags):
 
     with av.open(str(results / "videos" / lift["video"])) as container:
         n_frames = sum(1 for _ in container.decode(video=0))
-    assert n_frames >= 1
+    assert n_frames >= lift["mean_length"] > 0  # the batch runs until its longest episode ends
     # the scripted expert solves the task on the evaluation seeds (docs/sim.md: 100/100 over 100 seeds)
     assert base["tasks"]["lift_can"]["successes"] == 2 and base["policy"] == "expert"
     # the arm really started from the pretraining export: its log says the tactile parts came from it
