@@ -57,6 +57,10 @@ class ModelConfig:
     # (VLA.masked_loss). 1 is openpi's and FTP-1's loss; K > 1 lowers the gradient noise of the action chunk for
     # about K action-expert passes more (docs/training.md, "Flow samples per example").
     train_flow_samples: int = 1
+    # Training-time real-time chunking (arXiv 2512.05964, docs/realtime.md): each draw conditions on a clean action
+    # prefix of 0 .. rtc_prefix rows (uniform), marked by a learned embedding, with the loss on the other rows only.
+    # 0 (the default) is off: FTP-1's loss and parameters unchanged.
+    rtc_prefix: int = 0
     # "einsum": openpi's exact attention (parity tests); "xla" / "cudnn": jax.nn.dot_product_attention, the latter a
     # fused kernel on GPU (bf16/fp16 only).
     attention_impl: str = "einsum"
@@ -89,6 +93,13 @@ class ModelConfig:
         if not isinstance(self.train_flow_samples, int) or self.train_flow_samples < 1:
             raise ValueError(
                 f"model config train_flow_samples: expected an int >= 1, found {self.train_flow_samples!r}"
+            )
+        if isinstance(self.rtc_prefix, bool) or not isinstance(self.rtc_prefix, int) or self.rtc_prefix < 0:
+            raise ValueError(f"model config rtc_prefix: expected an int >= 0, found {self.rtc_prefix!r}")
+        if self.rtc_prefix >= self.action_horizon:
+            raise ValueError(
+                f"model config rtc_prefix: expected fewer rows than action_horizon {self.action_horizon}, "
+                f"found {self.rtc_prefix}"
             )
         sensors = tuple(
             TactileSensor.from_dict(s, where="model config tactile_sensors") for s in self.tactile_sensors

@@ -20,6 +20,7 @@ from flax import nnx
 
 from ftp1_jax.models import attention
 from ftp1_jax.models import gemma
+from ftp1_jax.models import rtc as rtc_lib
 from ftp1_jax.models import siglip
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
@@ -88,6 +89,11 @@ class VLA(nnx.Module):
             self.state_proj = nnx.Linear(cfg.action_dim, act.width, rngs=rngs)
             self.action_time_mlp_in = nnx.Linear(2 * act.width, act.width, rngs=rngs)
             self.action_time_mlp_out = nnx.Linear(act.width, act.width, rngs=rngs)
+        if cfg.rtc_prefix:
+            # training-time RTC: a learned marker added to the action tokens of the clean prefix rows
+            self.rtc_prefix_embed = nnx.Param(
+                jax.random.normal(rngs.params(), (act.width,), jnp.float32) * 0.02
+            )
         self._init_tactile(rngs)
 
     def _init_tactile(self, rngs: nnx.Rngs) -> None:
@@ -189,21 +195,45 @@ class VLA(nnx.Module):
             cond = ftp1_parts.proprio_condition(self, obs, cond)
         return self.llm.ada_modulation("action", cond)
 
-    def _action_segment(self, noisy_actions: jax.Array) -> attention.Segment:
+    def _action_tokens(self, noisy_actions: jax.Array, prefix_len: jax.Array | None) -> jax.Array:
+        """action_in_proj of the chunk [B, AH, AD] -> [B, AH, W_a]; with ``prefix_len`` [B] (training-time RTC,
+        ``cfg.rtc_prefix``) the first prefix_len[b] rows (the clean prefix) get the learned prefix marker added."""
+        tokens = self.action_in_proj(noisy_actions)
+        if prefix_len is None:
+            return tokens
+        if not self.cfg.rtc_prefix:
+            raise ValueError(
+                "prefix_len: this model was not trained with a clean action prefix (model.rtc_prefix = 0); "
+                "use the guided RTC mode instead"
+            )
+        marked = rtc_lib.frozen_rows(prefix_len, noisy_actions.shape[1])[..., None]
+        embed = self.rtc_prefix_embed[...].astype(tokens.dtype)
+        return tokens + jnp.where(marked, embed, jnp.zeros_like(embed))
+
+    def _action_segment(
+        self, noisy_actions: jax.Array, prefix_len: jax.Array | None = None
+    ) -> attention.Segment:
         """adaRMS variants: the suffix is the projected action chunk alone, one block. [B, AH, AD] -> [B, AH, W_a]."""
         b, ah = noisy_actions.shape[:2]
         blocks = np.full(ah, self.suffix_first_block, np.int32)
-        return attention.Segment.create(self.action_in_proj(noisy_actions), jnp.ones((b, ah), bool), blocks)
+        return attention.Segment.create(
+            self._action_tokens(noisy_actions, prefix_len), jnp.ones((b, ah), bool), blocks
+        )
 
     @at.typecheck
     def embed_suffix(
-        self, obs: Observation, noisy_actions: at.Float[at.Array, "b h a"], timestep: at.Float[at.Array, " b"]
+        self,
+        obs: Observation,
+        noisy_actions: at.Float[at.Array, "b h a"],
+        timestep: at.Float[at.Array, " b"],
+        prefix_len: at.Int[at.Array, " b"] | None = None,
     ) -> tuple[attention.Segment, at.Float[at.Array, "b c"] | None]:
-        """noisy_actions [B, AH, AD], timestep [B] -> (suffix segment, adaRMS condition [B, C] or None)."""
+        """noisy_actions [B, AH, AD], timestep [B] -> (suffix segment, adaRMS condition [B, C] or None).
+        prefix_len [B]: rows marked as the clean prefix (training-time RTC), or None."""
         if self.cfg.uses_adarms:
-            return self._action_segment(noisy_actions), self.time_condition(obs, timestep)
+            return self._action_segment(noisy_actions, prefix_len), self.time_condition(obs, timestep)
         first = self.suffix_first_block
-        action_tokens = self.action_in_proj(noisy_actions)
+        action_tokens = self._action_tokens(noisy_actions, prefix_len)
         b, ah = noisy_actions.shape[:2]
         # pi0: a state token (own block), then action tokens mixed with the time embedding.
         state_token = self.state_proj(obs.state)[:, None, :]
@@ -226,12 +256,17 @@ class VLA(nnx.Module):
 
     @at.typecheck
     def velocity_full(
-        self, obs: Observation, x_t: at.Float[at.Array, "b h a"], timestep: at.Float[at.Array, " b"]
+        self,
+        obs: Observation,
+        x_t: at.Float[at.Array, "b h a"],
+        timestep: at.Float[at.Array, " b"],
+        prefix_len: at.Int[at.Array, " b"] | None = None,
     ) -> at.Float[at.Array, "b h a"]:
-        """One joint forward pass over [prefix | tactile | suffix]. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD]."""
+        """One joint forward pass over [prefix | tactile | suffix]. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD].
+        prefix_len [B]: the clean action prefix's rows (training-time RTC), or None."""
         prefix = self.embed_prefix(obs)
         tactile = self.embed_tactile(obs)
-        suffix, cond = self.embed_suffix(obs, x_t, timestep)
+        suffix, cond = self.embed_suffix(obs, x_t, timestep, prefix_len)
         segments = [s for s in (prefix, tactile, suffix) if s is not None]
         full = attention.concat_layouts(segments)
         mask = attention.make_attention_mask(
@@ -263,22 +298,23 @@ class VLA(nnx.Module):
         timestep: at.Float[at.Array, " b"] | None,
         *,
         modulation: gemma.AdaModulation | None = None,
+        prefix_len: at.Int[at.Array, " b"] | None = None,
     ) -> at.Float[at.Array, "b h a"]:
         """Action-expert-only pass against the cached prefix/tactile keys. x_t [B, AH, AD], timestep [B] -> v [B, AH, AD].
 
         ``modulation`` (adaRMS variants): this step's precomputed ``step_modulations(...).index(i)``; then ``timestep``
-        is not used (pass None).
+        is not used (pass None). ``prefix_len`` [B]: the clean action prefix's rows (training-time RTC), or None.
         """
         if modulation is None:
             if timestep is None:
                 raise ValueError(
                     "velocity_cached: give the timestep [B] or this step's precomputed modulation"
                 )
-            suffix, cond = self.embed_suffix(obs, x_t, timestep)
+            suffix, cond = self.embed_suffix(obs, x_t, timestep, prefix_len)
         elif not self.cfg.uses_adarms:
             raise ValueError(f"velocity_cached: variant {self.cfg.variant!r} takes no adaRMS modulation")
         else:
-            suffix, cond = self._action_segment(x_t), None
+            suffix, cond = self._action_segment(x_t, prefix_len), None
         table = self.block_table()
         mask = jnp.concatenate(
             [
@@ -305,11 +341,17 @@ class VLA(nnx.Module):
         actions: at.Float[at.Array, "b h a"],
         noise: at.Float[at.Array, "b h a"],
         time: at.Float[at.Array, " b"],
+        prefix_len: at.Int[at.Array, " b"] | None = None,
     ) -> at.Float[at.Array, "b h a"]:
-        """Per-element squared error (v - u)² [B, AH, AD] for given noise [B, AH, AD] and time [B]."""
+        """Per-element squared error (v - u)² [B, AH, AD] for given noise [B, AH, AD] and time [B].
+
+        prefix_len [B] (training-time RTC): the first prefix_len[b] rows of x_t are the clean actions, marked as the
+        prefix (``_action_tokens``); their error is still returned (``masked_loss`` leaves them out)."""
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
-        v_t = self.velocity_full(obs, x_t, time)
+        if prefix_len is not None:
+            x_t = jnp.where(rtc_lib.frozen_rows(prefix_len, actions.shape[1])[..., None], actions, x_t)
+        v_t = self.velocity_full(obs, x_t, time, prefix_len)
         return jnp.square(v_t - (noise - actions))
 
     @at.typecheck
@@ -353,13 +395,22 @@ class VLA(nnx.Module):
         """
         _, noise_rng, time_rng = jax.random.split(rng, 3)
         k = self.cfg.train_flow_samples
+        b, h = actions.shape[:2]
+        prefix_len = None
+        if self.cfg.rtc_prefix:
+            # training-time RTC: a random-length clean prefix per draw, 0 .. rtc_prefix rows, left out of the loss
+            prefix_len = jax.random.randint(jax.random.fold_in(rng, 1), (k * b,), 0, self.cfg.rtc_prefix + 1)
+            keep = ~rtc_lib.frozen_rows(prefix_len, h)
+            action_mask = jnp.broadcast_to(action_mask, actions.shape) * keep.reshape(k, b, h, 1)
+            if k == 1:
+                action_mask = action_mask[0]
         if k == 1:
             noise = jax.random.normal(noise_rng, actions.shape)
             time = sample_flow_time(time_rng, actions.shape[:-2])
-            return masked_mse(self.flow_loss(obs, actions, noise, time), action_mask)
+            return masked_mse(self.flow_loss(obs, actions, noise, time, prefix_len), action_mask)
         noise = jax.random.normal(noise_rng, (k, *actions.shape)).reshape(-1, *actions.shape[1:])
         time = sample_flow_time(time_rng, (k, *actions.shape[:-2])).reshape(-1)
-        return masked_mse(self.shared_prefix_flow_loss(obs, actions, noise, time), action_mask)
+        return masked_mse(self.shared_prefix_flow_loss(obs, actions, noise, time, prefix_len), action_mask)
 
     @at.typecheck
     def shared_prefix_flow_loss(
@@ -368,9 +419,11 @@ class VLA(nnx.Module):
         actions: at.Float[at.Array, "b h a"],
         noise: at.Float[at.Array, "kb h a"],
         time: at.Float[at.Array, " kb"],
+        prefix_len: at.Int[at.Array, " kb"] | None = None,
     ) -> at.Float[at.Array, "k b h a"]:
         """(v - u)² [K, B, AH, AD] of K = KB / B draws per example (draw-major: row j·B + i is example i), with
-        one prefix/tactile pass for all K (``fill_cache`` + ``velocity_cached``)."""
+        one prefix/tactile pass for all K (``fill_cache`` + ``velocity_cached``). prefix_len [KB]: training-time RTC's
+        clean prefix per noisy chunk (as in ``flow_loss``), or None."""
         b = actions.shape[0]
         if noise.shape[0] % b:
             raise ValueError(f"shared_prefix_flow_loss: {noise.shape[0]} noisy chunks for a batch of {b}")
@@ -383,12 +436,15 @@ class VLA(nnx.Module):
         x0 = tile(actions)
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * x0
+        if prefix_len is not None:
+            x_t = jnp.where(rtc_lib.frozen_rows(prefix_len, x0.shape[1])[..., None], x0, x_t)
         v_t = self.velocity_cached(
             jax.tree.map(tile, obs),
             tuple(tile(c, axis=1) for c in kv_cache),
             jax.tree.map(tile, cached),
             x_t,
             time,
+            prefix_len=prefix_len,
         )
         return jnp.square(v_t - (noise - x0)).reshape(k, *actions.shape)
 
@@ -403,6 +459,8 @@ class VLA(nnx.Module):
         num_steps: int = 10,
         unroll: int | bool = 1,
         precompute: bool = True,
+        prev: rtc_lib.PrevChunk | None = None,
+        rtc: rtc_lib.RTCSettings | None = None,
     ) -> at.Float[at.Array, "b h a"]:
         """The sampler's step loop against a filled cache (``fill_cache``): ``num_steps`` Euler steps from noise
         [B, AH, AD] at t = 1 to t = 0 at the times of ``euler_times``. Returns x_0 [B, AH, AD] float32.
@@ -410,7 +468,21 @@ class VLA(nnx.Module):
         ``precompute`` (adaRMS variants): every step's conditioning (time MLP, proprioception, all adaRMS
         projections) is computed before the loop (``step_modulations``) instead of inside each step; same numbers up
         to float32 rounding. ``unroll``: the loop's unroll factor (``jax.lax.fori_loop``; True unrolls it fully).
+        ``prev`` (with ``rtc``, default ``RTCSettings()``): real-time chunking against the previous chunk
+        (``_denoise_rtc``); None is the plain sampler.
         """
+        if prev is not None:
+            return self._denoise_rtc(
+                obs,
+                kv_cache,
+                cached,
+                noise,
+                prev,
+                rtc or rtc_lib.RTCSettings(),
+                num_steps,
+                unroll,
+                precompute,
+            )
         b = obs.batch_size
         times = euler_times(num_steps)
         dt = -1.0 / num_steps
@@ -426,6 +498,74 @@ class VLA(nnx.Module):
 
         return jax.lax.fori_loop(0, len(times), step, noise.astype(jnp.float32), unroll=unroll)
 
+    def _denoise_rtc(
+        self,
+        obs: Observation,
+        kv_cache: gemma.KVCache,
+        cached: attention.Segment,
+        noise: jax.Array,
+        prev: rtc_lib.PrevChunk,
+        rtc: rtc_lib.RTCSettings,
+        num_steps: int,
+        unroll: int | bool,
+        precompute: bool,
+    ) -> jax.Array:
+        """``denoise`` continuing ``prev`` (``models/rtc.py``). noise [B, AH, AD] -> x_0 [B, AH, AD] float32.
+
+        ``"guided"``: each Euler step takes v and the vector-Jacobian product of the denoised estimate
+        x̂_0(x) = x - t·v(x) with the weighted error W·(y - x̂_0) (one ``jax.vjp`` of the action expert in the same
+        compiled step), and integrates v - min(beta, ((1-t)² + t²)/((1-t)·t))·g; the frozen rows of x_t are reset
+        to t·noise + (1 - t)·y after every step (inpainting). ``"prefix"``: the frozen rows of x_t are y itself
+        (the clean prefix the model was trained on, marked by ``prefix_len``) and the step is the plain one. In
+        both, the returned frozen rows are exactly y.
+        """
+        b, h = noise.shape[:2]
+        times = euler_times(num_steps)
+        dt = -1.0 / num_steps
+        mods = self.step_modulations(obs, times) if precompute and self.cfg.uses_adarms else None
+        times_arr = jnp.asarray(times)
+        y = jnp.asarray(prev.actions, jnp.float32)
+        delay = jnp.clip(jnp.asarray(prev.delay, jnp.int32), 0, h)
+        frozen = rtc_lib.frozen_rows(delay, h)[..., None]  # [B, H, 1]
+        noise = noise.astype(jnp.float32)
+        prefix_len = delay if rtc.mode == "prefix" else None
+        if rtc.mode == "prefix" and not self.cfg.rtc_prefix:
+            raise ValueError(
+                "RTC mode 'prefix' needs a model trained with model.rtc_prefix > 0; this one has rtc_prefix = 0"
+            )
+        weights = rtc_lib.guidance_weights(delay, jnp.maximum(prev.overlap, delay), h, rtc.schedule)
+        weights = weights[..., None] * jnp.asarray(prev.dim_mask, jnp.float32)[:, None, :]  # [B, H, A]
+
+        def velocity(i, x):
+            if mods is None:
+                return self.velocity_cached(
+                    obs, kv_cache, cached, x, jnp.broadcast_to(times_arr[i], (b,)), prefix_len=prefix_len
+                )
+            return self.velocity_cached(
+                obs, kv_cache, cached, x, None, modulation=mods.index(i), prefix_len=prefix_len
+            )
+
+        def step(i, x_t):
+            t = times_arr[i]
+            if rtc.mode == "prefix":
+                v_t = velocity(i, x_t)
+                x_next = x_t + dt * v_t
+                return jnp.where(frozen, y, x_next)
+
+            def denoised(x):
+                v = velocity(i, x)
+                return x - t * v, v
+
+            x0_hat, vjp_fn, v_t = jax.vjp(denoised, x_t, has_aux=True)
+            (g,) = vjp_fn(weights * (y - x0_hat))
+            x_next = x_t + dt * (v_t - rtc_lib.guidance_scale(t, rtc.max_guidance) * g)
+            t_next = t + dt
+            return jnp.where(frozen, t_next * noise + (1.0 - t_next) * y, x_next)
+
+        x_init = jnp.where(frozen, y, noise) if rtc.mode == "prefix" else noise
+        x_0 = jax.lax.fori_loop(0, len(times), step, x_init, unroll=unroll)
+        return jnp.where(frozen, y, x_0)
+
     @at.typecheck
     def sample_actions(
         self,
@@ -436,16 +576,27 @@ class VLA(nnx.Module):
         noise: at.Float[at.Array, "b h a"] | None = None,
         unroll: int | bool = 1,
         precompute: bool = True,
+        prev: rtc_lib.PrevChunk | None = None,
+        rtc: rtc_lib.RTCSettings | None = None,
     ) -> at.Float[at.Array, "b h a"]:
         """Euler integration from t = 1 (noise) to 0 with the prefix/tactile KV cache: ``fill_cache`` then
-        ``denoise`` (which takes ``unroll`` and ``precompute``). noise [B, AH, AD] (default: drawn from rng).
-        Returns [B, AH, AD]."""
+        ``denoise`` (which takes ``unroll``, ``precompute`` and the real-time-chunking ``prev`` / ``rtc``: the
+        previous chunk, its frozen delay rows and the guidance settings, ``models/rtc.py``). noise [B, AH, AD]
+        (default: drawn from rng). Returns [B, AH, AD]; without ``prev`` exactly the plain sampler."""
         b = obs.batch_size
         if noise is None:
             noise = jax.random.normal(rng, (b, self.action_horizon, self.action_dim))
         kv_cache, cached = self.fill_cache(obs)
         return self.denoise(
-            obs, kv_cache, cached, noise, num_steps=num_steps, unroll=unroll, precompute=precompute
+            obs,
+            kv_cache,
+            cached,
+            noise,
+            num_steps=num_steps,
+            unroll=unroll,
+            precompute=precompute,
+            prev=prev,
+            rtc=rtc,
         )
 
 
