@@ -7,6 +7,10 @@ to every recorded frame); build the trainer's batch form (``data.trainer_batch``
 sample (``policies/sampler.py``: ``batch_observation``, the training step's model inputs, then
 ``VLA.sample_actions``); apply ``transforms.outputs`` (unnormalise, ``RobotOutputs``). Returns numpy
 ``{"actions": (H, A) float32, "policy_timing": {...}}``.
+
+Real-time chunking (docs/realtime.md): ``infer(obs, prev_actions=..., delay=d)`` samples the chunk that continues
+a previous one (robot actions in the new chunk's time frame), its first ``d`` control steps frozen to it and the
+overlap guided towards it (``models/rtc.py``); without ``prev_actions`` the sampler is the plain one.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from ftp1_jax.data.source import to_model_sample
 from ftp1_jax.data.trainer_batch import example_batch
 from ftp1_jax.embodiment.schema import TactileGroupSpec
 from ftp1_jax.models import batch as model_batch
+from ftp1_jax.models import rtc as rtc_lib
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.observation import Observation
 from ftp1_jax.policies import robots as robots_lib
@@ -70,8 +75,11 @@ class Policy:
         metadata: Mapping[str, Any] | None = None,
         unroll: int | bool = 1,
         precompute: bool = True,
+        rtc: rtc_lib.RTCSettings | None = None,
     ):
         cfg: ModelConfig = model.cfg
+        # real-time chunking settings (default: training-time RTC for a model trained with rtc_prefix, else guided)
+        self.rtc = rtc or rtc_lib.RTCSettings(mode="prefix" if cfg.rtc_prefix else "guided")
         self.cfg, self.domain, self.norm_stats = cfg, domain, list(norm_stats)
         self.layout = robots_lib.get_robot_layout(robot)
         self.sampler = Sampler(model, num_steps=num_steps, unroll=unroll, precompute=precompute, seed=seed)
@@ -199,17 +207,72 @@ class Policy:
             raise ValueError(f"infer: noise must have shape ({h}, {d}), found {noise.shape}")
         return batch, unified_state, noise.reshape(1, h, d)
 
+    def _model_prev(
+        self, prev_actions: Any, delay: Any, unified_state: np.ndarray, where: str
+    ) -> tuple[np.ndarray, int, int, np.ndarray]:
+        """A previous chunk in robot actions (n, A), n <= H rows in the new chunk's time frame, and the delay d
+        (control steps) -> (normalised unified (H, 120) float32 zero-padded, frozen rows (d, + 1 when chunks start
+        at the present), overlap n, dim mask (120,) float32: the robot's action dims)."""
+        h, a = self.cfg.action_horizon, self.action_dim
+        prev = np.asarray(prev_actions, np.float64)
+        if prev.ndim != 2 or prev.shape[1] != a or not 1 <= prev.shape[0] <= h:
+            raise ValueError(f"{where}: prev_actions must have shape (n <= {h}, {a}), found {prev.shape}")
+        if not np.all(np.isfinite(prev)):
+            raise ValueError(f"{where}: prev_actions has non-finite values")
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or delay < 0:
+            raise ValueError(f"{where}: delay must be an int >= 0 (control steps), found {delay!r}")
+        frozen = int(delay) + int(self.chunk_starts_at_present)
+        if frozen > prev.shape[0]:
+            raise ValueError(
+                f"{where}: delay {delay} freezes {frozen} rows but prev_actions has only {prev.shape[0]}"
+            )
+        unified = robots_lib.actions_to_unified(prev, unified_state, self.layout)
+        normed = norm_lib.normalize({"actions": unified}, self.norm_stats)["actions"]
+        out = np.zeros((h, self.cfg.action_dim), np.float32)
+        out[: prev.shape[0]] = normed
+        mask = np.zeros(self.cfg.action_dim, np.float32)
+        mask[list(self.layout.action_dims)] = 1.0
+        return out, frozen, prev.shape[0], mask
+
+    def _prev_chunk(self, parts: Sequence[tuple[np.ndarray, int, int, np.ndarray]]) -> rtc_lib.PrevChunk:
+        """Stack per-row ``_model_prev`` results (B rows) into the sampler's ``PrevChunk`` (numpy leaves)."""
+        return rtc_lib.PrevChunk(
+            actions=np.stack([p[0] for p in parts]),
+            delay=np.array([p[1] for p in parts], np.int32),
+            overlap=np.array([p[2] for p in parts], np.int32),
+            dim_mask=np.stack([p[3] for p in parts]),
+        )
+
+    def _no_prev(self) -> tuple[np.ndarray, int, int, np.ndarray]:
+        """A batch row without a previous chunk: nothing frozen, nothing guided."""
+        d = self.cfg.action_dim
+        return np.zeros((self.cfg.action_horizon, d), np.float32), 0, 0, np.zeros(d, np.float32)
+
     # --- inference ------------------------------------------------------------------------------------------
-    def infer(self, obs: dict, *, noise: np.ndarray | None = None) -> dict:
+    def infer(
+        self,
+        obs: dict,
+        *,
+        noise: np.ndarray | None = None,
+        prev_actions: np.ndarray | None = None,
+        delay: int = 0,
+        rtc: rtc_lib.RTCSettings | None = None,
+    ) -> dict:
         """One raw observation (no batch axis) -> ``{"actions": (H, A) float32, "policy_timing": {...}}``.
 
         ``noise`` (H, 120) (or the observation key ``noise``) fixes the sampler's initial noise; otherwise it
-        is drawn from the policy's key (``seed``), split once per call.
+        is drawn from the policy's key (``seed``), split once per call. ``prev_actions`` (n <= H, A): the previous
+        chunk's robot actions for the same control steps as this chunk's rows 0..n-1 (real-time chunking); its
+        rows for the first ``delay`` control steps (those that execute before this chunk arrives) are frozen and
+        the rest guide the overlap (``rtc``, default the policy's ``self.rtc``). None: the plain sampler.
         """
         t0 = time.perf_counter()
         batch, unified_state, noise = self._prepare(obs, noise)
+        prev = None
+        if prev_actions is not None:
+            prev = self._prev_chunk([self._model_prev(prev_actions, delay, unified_state, "infer")])
         t1 = time.perf_counter()
-        normed, compile_ms = self.sampler(batch, noise)
+        normed, compile_ms = self.sampler(batch, noise, prev, rtc or self.rtc)
         t2 = time.perf_counter()
         actions = self.robot_actions(normed[0], unified_state)
         t3 = time.perf_counter()
@@ -217,12 +280,22 @@ class Policy:
         timing |= {"model_ms": (t2 - t1) * 1e3 - compile_ms, "compile_ms": compile_ms}
         return {"actions": actions, "policy_timing": timing}
 
-    def infer_batch(self, observations: Sequence[dict], *, noise: np.ndarray | None = None) -> list[dict]:
+    def infer_batch(
+        self,
+        observations: Sequence[dict],
+        *,
+        noise: np.ndarray | None = None,
+        prev_actions: Sequence[np.ndarray | None] | None = None,
+        delays: Sequence[int] | None = None,
+        rtc: rtc_lib.RTCSettings | None = None,
+    ) -> list[dict]:
         """B raw observations -> B results of ``infer``, sampled in one call of the model at batch B.
 
         Each observation goes through the same transforms as ``infer``; ``noise`` (B, H, 120) fixes the initial
         noise per row (else each row draws its own, as ``infer`` would). The observations must share one input
         signature (same cameras, tactile groups and prompt length), as a batch of one robot's environments does.
+        ``prev_actions`` / ``delays`` (B entries each; a None entry: no previous chunk for that row) are ``infer``'s
+        real-time-chunking arguments per row; all rows then go through the RTC sampler.
         """
         if not observations:
             raise ValueError("infer_batch: expected at least one observation, found none")
@@ -238,8 +311,25 @@ class Policy:
                 "batch only observations of one robot and sensor set"
             )
         batch = jax.tree.map(lambda *xs: np.concatenate(xs), *(p[0] for p in parts))
+        prev = None
+        if prev_actions is not None:
+            if len(prev_actions) != len(observations):
+                raise ValueError(
+                    f"infer_batch: {len(prev_actions)} prev_actions entries for {len(observations)} observations"
+                )
+            delays = [0] * len(observations) if delays is None else list(delays)
+            if len(delays) != len(observations):
+                raise ValueError(f"infer_batch: {len(delays)} delays for {len(observations)} observations")
+            prev = self._prev_chunk(
+                [
+                    self._no_prev()
+                    if pa is None
+                    else self._model_prev(pa, delays[i], p[1], f"infer_batch row {i}")
+                    for i, (pa, p) in enumerate(zip(prev_actions, parts))
+                ]
+            )
         t1 = time.perf_counter()
-        normed, compile_ms = self.sampler(batch, np.concatenate([p[2] for p in parts]))
+        normed, compile_ms = self.sampler(batch, np.concatenate([p[2] for p in parts]), prev, rtc or self.rtc)
         t2 = time.perf_counter()
         out = [{"actions": self.robot_actions(normed[i], p[1])} for i, p in enumerate(parts)]
         timing = {"infer_ms": (time.perf_counter() - t0) * 1e3, "model_ms": (t2 - t1) * 1e3 - compile_ms}

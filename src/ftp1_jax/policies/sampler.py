@@ -3,7 +3,9 @@
 One ``jax.jit`` of ``batch_observation`` (``models/batch.py``, the training step's own model inputs) followed by
 ``VLA.sample_actions`` (prefix + tactile KV cache filled once, the action expert per Euler step). The model state is
 an argument, not closed over, so the executable embeds no weights; each new input signature (tree structure,
-shapes, dtypes) is lowered and compiled ahead of time once and cached.
+shapes, dtypes) is lowered and compiled ahead of time once and cached. A call with a previous chunk (real-time
+chunking, ``models/rtc.py``) uses a second compiled function, keyed also by its static ``RTCSettings``; a call
+without one is the plain sampler, unchanged.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from flax import nnx
 
 from ftp1_jax.models import batch as model_batch
+from ftp1_jax.models import rtc as rtc_lib
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +48,7 @@ class Sampler:
         shape = (1, self.cfg.action_horizon, self.cfg.action_dim)
         self._noise_fn = jax.jit(lambda key: jax.random.normal(key, shape, jnp.float32))
         self._sample_fn = jax.jit(self._sample)
+        self._sample_rtc_fn = jax.jit(self._sample_rtc, static_argnums=(4,))
 
     def draw_noise(self) -> np.ndarray:
         """(1, H, A) float32 initial noise from the sampler's key, split once per call."""
@@ -64,15 +68,51 @@ class Sampler:
             precompute=self.precompute,
         )
 
-    def __call__(self, batch: dict[str, np.ndarray], noise: np.ndarray) -> tuple[np.ndarray, float]:
-        sig = signature((batch, noise))
+    def _sample_rtc(
+        self,
+        state: nnx.State,
+        batch: dict[str, jax.Array],
+        noise: jax.Array,
+        prev: rtc_lib.PrevChunk,
+        rtc: rtc_lib.RTCSettings,
+    ) -> jax.Array:
+        self.trace_count += 1
+        model = nnx.merge(self.graphdef, state)
+        obs = model_batch.batch_observation(batch, self.cfg)
+        return model.sample_actions(
+            jax.random.key(0),
+            obs,
+            num_steps=self.num_steps,
+            noise=noise,
+            unroll=self.unroll,
+            precompute=self.precompute,
+            prev=prev,
+            rtc=rtc,
+        )
+
+    def __call__(
+        self,
+        batch: dict[str, np.ndarray],
+        noise: np.ndarray,
+        prev: rtc_lib.PrevChunk | None = None,
+        rtc: rtc_lib.RTCSettings | None = None,
+    ) -> tuple[np.ndarray, float]:
+        """(B, H, A) normalised actions and the compile time in ms. ``prev`` (numpy leaves, B rows) and ``rtc``:
+        sample the chunk that continues a previous one (``models/rtc.py``); None: the plain sampler."""
+        if prev is None:
+            sig, args = signature((batch, noise)), (self.state, batch, noise)
+            lower = lambda: self._sample_fn.lower(*args)  # noqa: E731
+        else:
+            rtc = rtc or rtc_lib.RTCSettings()
+            sig, args = (signature((batch, noise, prev)), rtc), (self.state, batch, noise, prev)
+            lower = lambda: self._sample_rtc_fn.lower(*args, rtc)  # noqa: E731
         fn, compile_ms = self._compiled.get(sig), 0.0
         if fn is None:
             t0 = time.perf_counter()
-            fn = self._compiled[sig] = self._sample_fn.lower(self.state, batch, noise).compile()
+            fn = self._compiled[sig] = lower().compile()
             compile_ms = (time.perf_counter() - t0) * 1e3
             logger.info("compiled the sample function for a new input signature in %.0f ms", compile_ms)
-        return np.asarray(fn(self.state, batch, noise)), compile_ms
+        return np.asarray(fn(*args)), compile_ms
 
     @property
     def num_compiled(self) -> int:

@@ -22,6 +22,7 @@ from typing import Any
 ERROR_KEY = "error"
 TIMING_KEY = "server_timing"
 INPUT_SPEC_METADATA_KEY = "input_spec"  # where the server puts PolicyInputSpec.to_dict() in its metadata
+RTC_KEY = "rtc"  # request key: real-time chunking against the connection's last chunk (server.rtc_arguments)
 API_KEY_HEADER = "Authorization"  # openpi-client sends "Authorization: Api-Key <key>" on the handshake
 API_KEY_SCHEME = "Api-Key"
 

@@ -8,6 +8,13 @@ Bounds: the server binds loopback unless told otherwise; with an API key the han
 ``Authorization: Api-Key <key>`` header (else HTTP 401); a frame larger than ``max_request_bytes`` closes its
 connection with code 1009 before the frame is read; at most ``max_queue`` requests wait for the worker (more
 get a ``Busy`` error reply at once); a connection idle for ``idle_timeout`` seconds is closed.
+
+Real-time chunking (docs/realtime.md): each connection keeps the last ``actions`` chunk it was sent. A request
+with ``"rtc": {"shift": k, "delay": d}`` asks for the chunk that continues it: rows k.. of the kept chunk are the
+previous chunk in the new chunk's time frame (k control steps have passed since it was queried), the first d
+control steps are frozen (``policy.infer(obs, prev_actions=..., delay=d)``). ``"rtc": {"prev_actions": (n, A),
+"delay": d}`` sends the previous rows explicitly (a client whose actions are relative to the pose of each query
+re-expresses them itself). A request without ``rtc``, or the first of a connection, is a plain query.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from collections.abc import Callable
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 import websockets
 from websockets.asyncio.server import ServerConnection
 from websockets.asyncio.server import serve
@@ -39,6 +47,7 @@ from ftp1_jax.serving import msgpack_numpy
 from ftp1_jax.serving.protocol import API_KEY_HEADER
 from ftp1_jax.serving.protocol import API_KEY_SCHEME
 from ftp1_jax.serving.protocol import INPUT_SPEC_METADATA_KEY
+from ftp1_jax.serving.protocol import RTC_KEY
 from ftp1_jax.serving.protocol import TIMING_KEY
 from ftp1_jax.serving.protocol import ErrorType
 from ftp1_jax.serving.protocol import error_reply
@@ -53,6 +62,41 @@ DEFAULT_IDLE_TIMEOUT_S = 600.0
 # websockets buffers up to this many received frames per connection before it stops reading the socket
 # (TCP back-pressure); with max_request_bytes it bounds what one pipelining client can make us hold.
 _FRAME_BUFFER = (2, 1)
+
+
+def rtc_arguments(rtc: Any, last_actions: Any) -> dict[str, Any]:
+    """A request's ``rtc`` entry and the connection's last chunk (H, A) -> ``policy.infer`` keyword arguments
+    (``prev_actions`` (n, A), ``delay``), or {} for a plain query (no ``rtc``, or no chunk sent yet)."""
+    if rtc is None:
+        return {}
+    if not isinstance(rtc, Mapping):
+        raise ValueError(
+            f"'rtc' must be a dict with 'shift' or 'prev_actions' and 'delay', found {type(rtc).__name__}"
+        )
+    unknown = sorted(set(rtc) - {"shift", "delay", "prev_actions"})
+    if unknown:
+        raise ValueError(f"'rtc' has unknown keys {unknown}; expected 'shift', 'delay', 'prev_actions'")
+    delay = rtc.get("delay", 0)
+    if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+        raise ValueError(f"'rtc.delay' must be an int >= 0 (control steps), found {delay!r}")
+    if "prev_actions" in rtc:
+        prev = np.asarray(rtc["prev_actions"])
+        if prev.ndim != 2:
+            raise ValueError(f"'rtc.prev_actions' must be an (n, A) array, found shape {prev.shape}")
+        return {"prev_actions": prev, "delay": delay}
+    shift = rtc.get("shift")
+    if isinstance(shift, bool) or not isinstance(shift, int) or shift < 0:
+        raise ValueError(
+            f"'rtc.shift' must be an int >= 0 (control steps since the last query), found {shift!r}"
+        )
+    if last_actions is None:
+        return {}  # the connection's first query: nothing to continue
+    last = np.asarray(last_actions)
+    if shift >= last.shape[0]:
+        raise ValueError(
+            f"'rtc.shift' {shift} is past the last chunk sent on this connection ({last.shape[0]} rows)"
+        )
+    return {"prev_actions": last[shift:], "delay": delay}
 
 
 def api_key_matches(header: str | None, api_key: str) -> bool:
@@ -238,6 +282,7 @@ class WebsocketPolicyServer:
         try:
             await ws.send(self._metadata_frame)
             prev_total_ms: float | None = None
+            session: dict[str, Any] = {}  # this connection's state: the last chunk sent ("actions")
             while True:
                 try:
                     async with asyncio.timeout(self._idle_timeout):
@@ -250,7 +295,7 @@ class WebsocketPolicyServer:
                     return
                 start = time.perf_counter()
                 try:
-                    reply = await self._answer(message)
+                    reply = await self._answer(message, session)
                 except Exception as exc:  # a server bug must not take the connection down
                     logger.exception("failed to answer a request")
                     reply = error_reply(
@@ -274,8 +319,12 @@ class WebsocketPolicyServer:
         finally:
             logger.info("connection from %s closed", ws.remote_address)
 
-    async def _answer(self, message: str | bytes) -> dict[str, Any] | None:
-        """Turn one request frame into a reply dict (an output or an error); ``None`` if shutting down."""
+    async def _answer(
+        self, message: str | bytes, session: dict[str, Any] | None = None
+    ) -> dict[str, Any] | None:
+        """Turn one request frame into a reply dict (an output or an error); ``None`` if shutting down.
+        ``session``: the connection's state (the last chunk sent, for real-time chunking requests)."""
+        session = {} if session is None else session
         if isinstance(message, str):
             return error_reply(
                 ErrorType.DECODE,
@@ -289,6 +338,10 @@ class WebsocketPolicyServer:
             return error_reply(
                 ErrorType.VALIDATION, f"expected an observation dict, found {type(obs).__name__}"
             )
+        try:
+            infer_kwargs = rtc_arguments(obs.pop(RTC_KEY, None), session.get("actions"))
+        except ValueError as exc:
+            return error_reply(ErrorType.VALIDATION, str(exc), key=RTC_KEY)
         if self._spec is not None:
             try:
                 validate_observation(obs, self._spec)
@@ -305,7 +358,7 @@ class WebsocketPolicyServer:
         submitted = time.perf_counter()
         try:
             future = asyncio.get_running_loop().run_in_executor(
-                self._executor, self._timed_infer, obs, submitted
+                self._executor, self._timed_infer, obs, submitted, infer_kwargs
             )
         except RuntimeError:  # the executor is shut down: we are stopping
             if self._stopping:
@@ -332,12 +385,16 @@ class WebsocketPolicyServer:
                 ErrorType.INFERENCE, f"policy.infer returned {type(output).__name__}, expected a dict"
             )
         reply = dict(output)
+        if "actions" in reply:
+            session["actions"] = reply["actions"]
         reply[TIMING_KEY] = {"infer_ms": infer_ms, "queue_ms": queue_ms}
         return reply
 
-    def _timed_infer(self, obs: dict, submitted: float) -> tuple[Any, float, float]:
+    def _timed_infer(
+        self, obs: dict, submitted: float, kwargs: Mapping[str, Any] | None = None
+    ) -> tuple[Any, float, float]:
         start = time.perf_counter()
-        output = self._policy.infer(obs)
+        output = self._policy.infer(obs, **(kwargs or {}))
         end = time.perf_counter()
         return output, (start - submitted) * 1000.0, (end - start) * 1000.0
 

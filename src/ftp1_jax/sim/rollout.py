@@ -26,6 +26,13 @@ at control step k - 1 after the query, so recorded set-points replay exactly.
 A policy with ``infer_batch(list[obs]) -> list[{"actions": ...}]`` is queried once per control step for all
 environments that need a new chunk (padded to the batch size, so one compiled shape serves the run);
 otherwise ``infer`` is called per environment.
+
+Inference delay (``execution=Execution(mode, delay)``, docs/realtime.md): each environment's chunks go through a
+client-side ``serving.realtime_broker.RealtimeChunkBroker``; a reply is applied ``delay`` control steps after its
+query while the environment keeps executing the current chunk (``"naive"``, ``"rtc"``) or holds its set-point
+(``"sync"``). In ``"rtc"`` mode the query carries the rest of the current chunk, re-expressed relative to the
+wrist set-point of the new query, as ``infer_batch(..., prev_actions=, delays=)``. Each episode then records its
+commanded set-points and the steps where a new chunk took over (``EpisodeResult.commands`` / ``switches``).
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ import jax
 import numpy as np
 
 from ftp1_jax.embodiment import unified
+from ftp1_jax.serving.realtime_broker import MODES as EXECUTION_MODES
+from ftp1_jax.serving.realtime_broker import RealtimeChunkBroker
 from ftp1_jax.sim import env as env_mod
 from ftp1_jax.sim import experts
 from ftp1_jax.sim import scene
@@ -121,6 +130,26 @@ class EpisodeResult:
     length: int
     instruction: str
     frames: dict[str, np.ndarray] | None = None
+    # with an ``Execution``: (T, 4) commanded wrist x/y/z and opening per control step, the steps at which a new
+    # chunk's first row was commanded, and the steps with nothing to command (held set-point)
+    commands: np.ndarray | None = None
+    switches: tuple[int, ...] = ()
+    hold_steps: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Execution:
+    """How chunks execute under an inference delay: ``mode`` in ``"sync"``, ``"naive"``, ``"rtc"``
+    (``serving.realtime_broker``) and ``delay`` in control steps."""
+
+    mode: str = "sync"
+    delay: int = 0
+
+    def __post_init__(self) -> None:
+        if self.mode not in EXECUTION_MODES:
+            raise ValueError(f"Execution: mode must be one of {EXECUTION_MODES}, found {self.mode!r}")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"Execution: delay must be an int >= 0 (control steps), found {self.delay!r}")
 
 
 def _np_priv(priv: dict, i: int) -> dict:
@@ -155,15 +184,34 @@ def _observation(
     return obs
 
 
-def _query(policy, observations: list[dict], batch: int) -> list[np.ndarray]:
+def _query(
+    policy, observations: list[dict], batch: int, prev: list | None = None, delays: list[int] | None = None
+) -> list[np.ndarray]:
     """Chunks (H,120) for the observations: one ``infer_batch`` call (padded to ``batch`` with copies of the
-    first observation) when the policy has it, else one ``infer`` per observation."""
+    first observation) when the policy has it, else one ``infer`` per observation. ``prev`` / ``delays``: the
+    real-time-chunking arguments per observation (``Policy.infer_batch``), or None."""
+    kw = {}
     if hasattr(policy, "infer_batch"):
-        padded = observations + [observations[0]] * (batch - len(observations))
-        outs = policy.infer_batch(padded)[: len(observations)]
+        pad = batch - len(observations)
+        if prev is not None:
+            kw = {"prev_actions": list(prev) + [None] * pad, "delays": list(delays) + [0] * pad}
+        outs = policy.infer_batch(observations + [observations[0]] * pad, **kw)[: len(observations)]
+    elif prev is not None:
+        outs = [
+            policy.infer(o) if pa is None else policy.infer(o, prev_actions=pa, delay=d)
+            for o, pa, d in zip(observations, prev, delays)
+        ]
     else:
         outs = [policy.infer(o) for o in observations]
     return [np.asarray(o["actions"], np.float64) for o in outs]
+
+
+def _rebase(rows: np.ndarray, old_base: np.ndarray, new_base: np.ndarray) -> np.ndarray:
+    """Chunk rows (n, 120) relative to the wrist set-point ``old_base`` -> relative to ``new_base`` (same
+    targets)."""
+    out = np.array(rows, np.float64)
+    out[:, WRIST_DIMS] += old_base - new_base
+    return out
 
 
 def run_batch(
@@ -178,6 +226,7 @@ def run_batch(
     key_seed: int = 0,
     frame_hook=None,
     tail_steps: int = 0,
+    execution: Execution | None = None,
 ) -> list[EpisodeResult]:
     """Roll out one episode per seed in parallel (one vmapped env each) and judge it.
 
@@ -187,7 +236,8 @@ def run_batch(
     episode keeps running (and recording) after its success step, within ``horizon``. Demonstrations need
     that tail: an episode cut at its first success frame teaches a policy to stop exactly at the success
     threshold (the last command, which crosses it, is never a recorded state). ``length`` stays the success
-    step.
+    step. execution: the inference delay and the execution mode (module docstring); None: the synchronous
+    harness (a chunk is computed at no cost in control steps).
     """
     b = len(seeds)
     cfg = sim.config
@@ -218,6 +268,13 @@ def run_batch(
         if hasattr(policy, "reset"):
             policy.reset(i)
     queues: list[list[np.ndarray]] = [[] for _ in range(b)]
+    brokers = None
+    if execution is not None:
+        brokers = [
+            RealtimeChunkBroker(execute=replan_every, delay=execution.delay, mode=execution.mode, skip=skip)
+            for _ in range(b)
+        ]
+    commands: list[list[np.ndarray]] = [[] for _ in range(b)]
     bases = wrist.copy()
     status = ["running"] * b
     tail = [tail_steps] * b
@@ -232,13 +289,25 @@ def run_batch(
         sens_np = {k: np.asarray(v) for k, v in sens.items()}
         states = [unified_state(wrist[i], float(opening[i])) for i in range(b)]
         active = [status[i] == "running" or (status[i] == "success" and tail[i] > 0) for i in range(b)]
-        asking = [i for i in range(b) if active[i] and not queues[i]]
+        if brokers is None:
+            asking = [i for i in range(b) if active[i] and not queues[i]]
+        else:
+            requests = {i: brokers[i].poll() for i in range(b) if active[i]}
+            asking = [i for i, r in requests.items() if r is not None]
         # cameras only on the steps that use them: a query, a recorded frame or a video frame
         render = needs_images and (bool(asking) or record or frame_hook is not None)
         cams = jax.tree_util.tree_map(np.asarray, sim.render_cameras(ov, data)) if render else None
         if frame_hook is not None:
             frame_hook(t, cams, sens_np)
         if asking:
+            prev = delays = None
+            if brokers is not None and execution.mode == "rtc":
+                reqs = [requests[i] for i in asking]
+                prev = [
+                    None if r.prev_actions is None else _rebase(r.prev_actions, r.prev_frame, wrist[i])
+                    for i, r in zip(asking, reqs)
+                ]
+                delays = [r.delay for r in reqs]
             chunks = _query(
                 policy,
                 [
@@ -248,6 +317,8 @@ def run_batch(
                     for i in asking
                 ],
                 b,
+                prev,
+                delays,
             )
             for i, acts in zip(asking, chunks):
                 if acts.ndim != 2 or acts.shape[1] != unified.ACTION_DIM or acts.shape[0] < 1 + skip:
@@ -257,6 +328,9 @@ def run_batch(
                     )
                 if not np.all(np.isfinite(acts)):
                     raise ValueError(f"run_batch: policy returned non-finite actions (env {i}, step {t})")
+                if brokers is not None:
+                    brokers[i].deliver(acts, wrist[i].copy())
+                    continue
                 acts = acts[skip:]
                 queues[i] = list(acts[: max(1, min(replan_every, len(acts)))])
                 bases[i] = wrist[i]
@@ -271,10 +345,20 @@ def run_batch(
                     r.setdefault(cam, []).append(cams[cam][i])
                 for n in cfg.sensors:
                     r.setdefault(n, []).append(sens_np[n][i])
-            a = queues[i].pop(0)
-            target[i] = bases[i] + a[WRIST_DIMS]
-            new_open[i] = a[GRIPPER_DIM]
+            if brokers is None:
+                a = queues[i].pop(0)
+                target[i] = bases[i] + a[WRIST_DIMS]
+                new_open[i] = a[GRIPPER_DIM]
+                continue
+            row = brokers[i].act()
+            if row is not None:  # else hold the set-point
+                target[i] = row[1] + row[0][WRIST_DIMS]
+                new_open[i] = row[0][GRIPPER_DIM]
         wrist, opening = _setpoint(target, new_open)
+        if brokers is not None:
+            for i in range(b):
+                if active[i]:
+                    commands[i].append(np.concatenate([wrist[i], opening[i : i + 1]]))
         key, k = jax.random.split(key)
         data, sens, priv = sim.step(ov, data, _ctrl(wrist, opening), ft_bias, k)
         priv_np = jax.tree_util.tree_map(np.asarray, priv)
@@ -296,6 +380,13 @@ def run_batch(
         frames = None
         if record:
             frames = {k: np.stack(v) for k, v in rec[i].items()}
+        extra = {}
+        if brokers is not None:
+            extra = {
+                "commands": np.stack(commands[i]) if commands[i] else np.zeros((0, 4)),
+                "switches": tuple(brokers[i].switches),
+                "hold_steps": brokers[i].hold_steps,
+            }
         out.append(
             EpisodeResult(
                 e.seed,
@@ -304,6 +395,7 @@ def run_batch(
                 length[i],
                 e.instruction,
                 frames,
+                **extra,
             )
         )
     return out
