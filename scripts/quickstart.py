@@ -2,7 +2,7 @@
 """The toy run on the simulated tactile benchmark, end to end, on a CPU.
 
     python scripts/quickstart.py [--out runs/quickstart] [--tasks lift_can] [--episodes N]
-        [--eval-episodes 100] [--steps N] [--eval-every N] [--curve-episodes N]
+        [--eval-episodes 100] [--steps N] [--eval-every N] [--curve-episodes N] [--set KEY=VALUE ...]
 
 1. generate scripted-expert episodes for each task (C MuJoCo on a CPU, MJX on an accelerator; FTP-1's zarr
    format), unless present;
@@ -47,6 +47,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--curve-episodes", type=int, default=CURVE_EPISODES, help="episodes per learning-curve point"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a training-config override (e.g. model.rtc_prefix=9: training-time RTC, docs/realtime.md)",
     )
     parser.add_argument("--image-size", type=int, default=32, help="simulated camera resolution")
     parser.add_argument("--tactile-size", type=int, default=32, help="simulated gel-pad image resolution")
@@ -100,6 +107,12 @@ def main(argv: list[str] | None = None) -> int:
         overrides["num_train_steps"] = str(args.steps)
     if args.eval_every is not None:
         overrides["eval.every"] = str(args.eval_every)
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"--set expects KEY=VALUE, found {item!r}", file=sys.stderr)
+            return 2
+        overrides[key] = value
     overrides.update(
         {
             "eval.episodes": str(args.curve_episodes),

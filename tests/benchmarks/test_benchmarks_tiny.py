@@ -139,3 +139,23 @@ def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path, single_device_xla_
     )
     assert (tmp_path / "data" / "BenchGripper" / "data.zarr" / "meta" / "episode_ends" / ".zarray").exists()
     assert "end to end" in text
+
+
+@pytest.mark.slow
+def test_bench_rtc_gpu_tiny_times_plain_guided_and_prefix_sampling(tmp_path, single_device_xla_flags):
+    path = tmp_path / "rtc.json"
+    out, text = run_benchmark(
+        single_device_xla_flags,
+        "bench_rtc_gpu.py",
+        *("--iters", "3", "--warmup", "1", "--delay", "1", "--execute", "2", "--out", str(path)),
+    )
+    assert json.loads(path.read_text()) == out
+    assert out["preset"] == "ftp1_debug" and out["batch"] == 1 and out["frozen_rows"] == 2
+    assert out["overlap_rows"] == out["horizon"] - 2
+    res = out["results"]
+    for mode in ("plain", "guided", "prefix"):
+        r = res[mode]
+        assert r["compile_s"] > 0 and 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"] <= r["p99_ms"]
+    assert out["guided_over_plain"] == pytest.approx(res["guided"]["median_ms"] / res["plain"]["median_ms"])
+    assert out["prefix_over_plain"] == pytest.approx(res["prefix"]["median_ms"] / res["plain"]["median_ms"])
+    assert "guided / plain" in text and "median" in text
