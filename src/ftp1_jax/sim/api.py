@@ -13,6 +13,7 @@ from ftp1_jax.serving.builtin_policies import RandomPolicy
 from ftp1_jax.sim import env as env_mod
 from ftp1_jax.sim import rollout
 from ftp1_jax.sim import scene
+from ftp1_jax.sim import smoothness as smooth_mod
 from ftp1_jax.sim import tactile
 from ftp1_jax.sim import tasks as tasks_mod
 
@@ -225,11 +226,14 @@ def evaluate(
     frame_hook=None,
     policy_name: str | None = None,
     calibration: dict | None = None,
+    execution: rollout.Execution | None = None,
 ) -> dict:
     """Closed-loop success rate of ``policy`` (an object, or "expert"/"random") on ``episodes`` seeded
     episodes (seeds ``seed..seed+episodes-1``), ``batch_size`` envs at a time (the last batch is padded, so one
     compiled shape serves every call with that batch size). Returns the summary
-    dict of :func:`rollout.summarize` plus ``seconds`` and ``env_steps_per_s``."""
+    dict of :func:`rollout.summarize` plus ``seconds`` and ``env_steps_per_s``. ``execution``: an inference delay
+    and execution mode (``rollout.Execution``, docs/realtime.md); then the summary also holds ``execution`` and
+    the ``smoothness`` of the commanded set-points (``sim.smoothness.smoothness``)."""
     t0 = time.time()
     tk = tasks_mod.get_task(task)
     sensors = parse_sensors(sensor)
@@ -245,12 +249,22 @@ def evaluate(
     hook = frame_hook
     for seeds, real in _batches(list(range(seed, seed + episodes)), batch_size):
         res = rollout.run_batch(
-            sim, policy, tk, seeds, replan_every=replan_every, horizon=horizon, frame_hook=hook
+            sim,
+            policy,
+            tk,
+            seeds,
+            replan_every=replan_every,
+            horizon=horizon,
+            frame_hook=hook,
+            execution=execution,
         )
         hook = None  # only the first batch feeds the video
         results += res[:real]
         steps += sum(r.length for r in res[:real])
     out = rollout.summarize(task, sensors, results, name)
+    if execution is not None:
+        out["execution"] = {"mode": execution.mode, "delay": execution.delay, "replan_every": replan_every}
+        out["smoothness"] = smooth_mod.smoothness(results)
     dt = time.time() - t0
     out["seconds"] = dt
     out["env_steps_per_s"] = steps / dt
