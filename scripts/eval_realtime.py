@@ -97,11 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     delays, modes = _ints(args.delays, "delays"), [m.strip() for m in args.modes.split(",") if m.strip()]
     from ftp1_jax import sim
+    from ftp1_jax.models.rtc import RTCSettings
     from ftp1_jax.sim import api as sim_api
     from ftp1_jax.sim import rollout
     from ftp1_jax.sim.video import FrameStrip
-
-    from ftp1_jax.models.rtc import RTCSettings
 
     known = ("sync", "naive", *GUIDED)
     bad = [m for m in modes if m not in known]
