@@ -60,7 +60,7 @@ class PrevChunk:
     previous chunk's row for the same control step; rows past ``overlap`` are ignored); delay [B] int32: the
     leading rows that execute before the new chunk arrives, frozen to ``actions``; overlap [B] int32 (>= delay):
     rows of ``actions`` that are defined; dim_mask [B, A] float32: the action dims the previous chunk defines
-    (1) or leaves free (0).
+    (1; frozen and guided) or leaves free (0).
     """
 
     actions: jax.Array

@@ -517,7 +517,7 @@ class VLA(nnx.Module):
         compiled step), and integrates v - min(beta, ((1-t)² + t²)/((1-t)·t))·g; the frozen rows of x_t are reset
         to t·noise + (1 - t)·y after every step (inpainting). ``"prefix"``: the frozen rows of x_t are y itself
         (the clean prefix the model was trained on, marked by ``prefix_len``) and the step is the plain one. In
-        both, the returned frozen rows are exactly y.
+        both, the returned frozen rows are exactly y in the dims of ``prev.dim_mask`` (the other dims are free).
         """
         b, h = noise.shape[:2]
         times = euler_times(num_steps)
@@ -526,7 +526,8 @@ class VLA(nnx.Module):
         times_arr = jnp.asarray(times)
         y = jnp.asarray(prev.actions, jnp.float32)
         delay = jnp.clip(jnp.asarray(prev.delay, jnp.int32), 0, h)
-        frozen = rtc_lib.frozen_rows(delay, h)[..., None]  # [B, H, 1]
+        dim_mask = jnp.asarray(prev.dim_mask, jnp.float32)[:, None, :]  # [B, 1, A]
+        frozen = rtc_lib.frozen_rows(delay, h)[..., None] & (dim_mask > 0)  # [B, H, A]
         noise = noise.astype(jnp.float32)
         prefix_len = delay if rtc.mode == "prefix" else None
         if rtc.mode == "prefix" and not self.cfg.rtc_prefix:
@@ -534,7 +535,7 @@ class VLA(nnx.Module):
                 "RTC mode 'prefix' needs a model trained with model.rtc_prefix > 0; this one has rtc_prefix = 0"
             )
         weights = rtc_lib.guidance_weights(delay, jnp.maximum(prev.overlap, delay), h, rtc.schedule)
-        weights = weights[..., None] * jnp.asarray(prev.dim_mask, jnp.float32)[:, None, :]  # [B, H, A]
+        weights = weights[..., None] * dim_mask  # [B, H, A]
 
         def velocity(i, x):
             if mods is None:

@@ -212,7 +212,7 @@ class Policy:
     ) -> tuple[np.ndarray, int, int, np.ndarray]:
         """A previous chunk in robot actions (n, A), n <= H rows in the new chunk's time frame, and the delay d
         (control steps) -> (normalised unified (H, 120) float32 zero-padded, frozen rows (d, + 1 when chunks start
-        at the present), overlap n, dim mask (120,) float32: the robot's action dims)."""
+        at the present), overlap n, dim mask (120,) float32: ``_prev_dims``)."""
         h, a = self.cfg.action_horizon, self.action_dim
         prev = np.asarray(prev_actions, np.float64)
         if prev.ndim != 2 or prev.shape[1] != a or not 1 <= prev.shape[0] <= h:
@@ -230,9 +230,23 @@ class Policy:
         normed = norm_lib.normalize({"actions": unified}, self.norm_stats)["actions"]
         out = np.zeros((h, self.cfg.action_dim), np.float32)
         out[: prev.shape[0]] = normed
-        mask = np.zeros(self.cfg.action_dim, np.float32)
-        mask[list(self.layout.action_dims)] = 1.0
-        return out, frozen, prev.shape[0], mask
+        return out, frozen, prev.shape[0], self._prev_dims
+
+    @property
+    def _prev_dims(self) -> np.ndarray:
+        """(120,) float32: the unified dims a previous chunk defines: the robot's action dims whose norm stats
+        round-trip through the norm stats (normalise(unnormalise(y)) == y). Under quantile stats a dim that was
+        constant in the data comes back from the robot as that constant, i.e. a clipped normalised value the
+        model never produces; freezing or guiding it would push the chunk off the data, so it stays free."""
+        if getattr(self, "_prev_dims_cache", None) is None:
+            probe = np.tile(np.array([[-0.5], [0.5]]), (1, self.cfg.action_dim))
+            raw = norm_lib.unnormalize({"actions": probe}, self.norm_stats)["actions"]
+            back = norm_lib.normalize({"actions": raw}, self.norm_stats)["actions"]
+            mask = np.all(np.abs(np.asarray(back, np.float64) - probe) < 1e-3, axis=0)
+            layout = np.zeros(self.cfg.action_dim, bool)
+            layout[list(self.layout.action_dims)] = True
+            self._prev_dims_cache = (mask & layout).astype(np.float32)
+        return self._prev_dims_cache
 
     def _prev_chunk(self, parts: Sequence[tuple[np.ndarray, int, int, np.ndarray]]) -> rtc_lib.PrevChunk:
         """Stack per-row ``_model_prev`` results (B rows) into the sampler's ``PrevChunk`` (numpy leaves)."""
