@@ -290,3 +290,31 @@ def test_training_step_layout_reads_params_ema_and_assets(ckpt, tmp_path):
     assert set(loaded) == set(want)
     np.testing.assert_array_equal(loaded[("action_out_proj", "bias")], 0.5)  # EMA replaces trained values
     np.testing.assert_array_equal(loaded[("action_out_proj", "kernel")], want[("action_out_proj", "kernel")])
+
+
+def test_rtc_previous_chunk_is_frozen_and_no_previous_chunk_is_the_plain_sampler(policy, fixture):
+    """Real-time chunking through the Policy: without a previous chunk infer is the plain sampler (the parity
+    tests above hold it to FTP-1's numbers); with one, the rows of the delay are the previous chunk's."""
+    obs = raw_obs(fixture, 0)
+    h, a = policy.action_horizon, policy.action_dim
+    noise = np.random.default_rng(3).standard_normal((h, a)).astype(np.float32)
+    plain = policy.infer(obs, noise=noise)["actions"]
+    np.testing.assert_array_equal(policy.infer(obs, noise=noise, prev_actions=None)["actions"], plain)
+    prev = policy.infer(obs, noise=noise[::-1].copy())["actions"]  # another chunk to continue
+    d = 1 if h <= 4 else 2
+    frozen = d + 1  # the present row and d control steps
+    out = policy.infer(obs, noise=noise, prev_actions=prev, delay=d)["actions"]
+    np.testing.assert_allclose(out[:frozen], prev[:frozen], rtol=1e-5, atol=1e-5)
+    assert np.abs(out[:frozen] - plain[:frozen]).max() > 1e-3  # the frozen rows were not the plain ones
+    # a batch row without a previous chunk is the plain sample (to rounding), one with it is frozen
+    both = policy.infer_batch(
+        [obs, obs], noise=np.stack([noise, noise]), prev_actions=[None, prev], delays=[0, d]
+    )
+    np.testing.assert_allclose(both[0]["actions"], plain, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(both[1]["actions"][:frozen], prev[:frozen], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"prev_actions must have shape \(n <= "):
+        policy.infer(obs, prev_actions=prev[:, :3], delay=0)
+    with pytest.raises(ValueError, match="freezes"):
+        policy.infer(obs, prev_actions=prev[:1], delay=1)
+    with pytest.raises(ValueError, match="delay must be an int >= 0"):
+        policy.infer(obs, prev_actions=prev, delay=-1)
