@@ -10,7 +10,7 @@ arrives; ``rtc``: inference-time RTC, guided sampling against the previous chunk
 (``exp``, beta 5); ``rtc_ones``: the same with weight 1 on the whole overlap), the policy of ``--checkpoint``
 runs ``--episodes`` seeded episodes (seeds 1,000,000 on, the quickstart's) through ``sim.rollout.run_batch`` with
 ``Execution(mode, d)``; ``--prefix-checkpoint`` (a policy trained with ``model.rtc_prefix``) adds the row
-``rtc_train`` (training-time RTC). At d = 0 ``naive`` is ``sync`` by construction and is not run again. Prints
+``rtc_train`` (training-time RTC; ``--modes none`` runs only those). At d = 0 ``naive`` is ``sync`` by construction and is not run again. Prints
 one line per cell: success with its 95 % Wilson interval, the mean wrist / gripper jump at chunk boundaries (mm),
 the interior wrist step (mm), the jerk (m/s³) and held steps; writes ``results.json`` (updated after every cell),
 the commanded set-points of the first episode of each cell (for ``scripts/plot_realtime.py``) and, at
@@ -44,7 +44,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--task", default="lift_can")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--delays", default="0,2,4,8")
-    p.add_argument("--modes", default="sync,naive,rtc")
+    p.add_argument(
+        "--modes", default="sync,naive,rtc", help="comma-separated modes, or none (rtc_train only)"
+    )
     p.add_argument("--batch-size", type=int, default=50)
     p.add_argument("--replan-every", type=int, default=8, help="rows executed per chunk (s)")
     p.add_argument("--image-size", type=int, default=32)
@@ -95,7 +97,8 @@ def run_cell(sim_env, policy, task, episodes, batch_size, replan_every, executio
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    delays, modes = _ints(args.delays, "delays"), [m.strip() for m in args.modes.split(",") if m.strip()]
+    delays = _ints(args.delays, "delays")
+    modes = [] if args.modes == "none" else [m.strip() for m in args.modes.split(",") if m.strip()]
     from ftp1_jax import sim
     from ftp1_jax.models.rtc import RTCSettings
     from ftp1_jax.sim import api as sim_api
