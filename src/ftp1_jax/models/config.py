@@ -62,6 +62,10 @@ class ModelConfig:
     # (VLA.masked_loss). 1 is openpi's and FTP-1's loss; K > 1 lowers the gradient noise of the action chunk for
     # about K action-expert passes more (docs/training.md, "Flow samples per example").
     train_flow_samples: int = 1
+    # Training-time real-time chunking (arXiv 2512.05964, docs/realtime.md): each draw conditions on a clean action
+    # prefix of 0 .. rtc_prefix rows (uniform), marked by a learned embedding, with the loss on the other rows only.
+    # 0 (the default) is off: FTP-1's loss and parameters unchanged.
+    rtc_prefix: int = 0
     # "einsum": openpi's exact attention (parity tests); "xla" / "cudnn": jax.nn.dot_product_attention, the latter a
     # fused kernel on GPU (bf16/fp16 only).
     attention_impl: str = "einsum"
@@ -99,6 +103,13 @@ class ModelConfig:
             raise ValueError(
                 "model config adarms_state_input=true: the pi0 variant has no adaRMS conditioning (its state is a "
                 "suffix token); use it with pi05, ftp1 or tactile_vla"
+            )
+        if isinstance(self.rtc_prefix, bool) or not isinstance(self.rtc_prefix, int) or self.rtc_prefix < 0:
+            raise ValueError(f"model config rtc_prefix: expected an int >= 0, found {self.rtc_prefix!r}")
+        if self.rtc_prefix >= self.action_horizon:
+            raise ValueError(
+                f"model config rtc_prefix: expected fewer rows than action_horizon {self.action_horizon}, "
+                f"found {self.rtc_prefix}"
             )
         sensors = tuple(
             TactileSensor.from_dict(s, where="model config tactile_sensors") for s in self.tactile_sensors
