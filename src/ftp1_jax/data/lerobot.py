@@ -38,10 +38,10 @@ from typing import Any
 
 import numpy as np
 
-from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.lerobot_format import LeRobotDataset
 from ftp1_jax.data.zarr_io import CAMERA_KEYS
+from ftp1_jax.embodiment import sensors as sensor_registry
 from ftp1_jax.embodiment.unified import ACTION_DIM
 from ftp1_jax.embodiment.unified import ARM_JOINT_DIM
 from ftp1_jax.embodiment.unified import GRIPPER_HAND_SLOT

@@ -313,9 +313,7 @@ def run_batch(
             chunks = _query(
                 policy,
                 [
-                    _observation(
-                        states[i], eps[i], i, _np_priv(priv_np, i), cams, sens_np, observed, groups
-                    )
+                    _observation(states[i], eps[i], i, _np_priv(priv_np, i), cams, sens_np, observed, groups)
                     for i in asking
                 ],
                 b,
