@@ -21,6 +21,7 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
+CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -167,13 +168,32 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
         lines += table(
             {**exp1, **base6}, six, "Experiment 1 / six-task policy: success, pooled over seeds (95 % CI)"
         )
-        lines += ["Differences outside the intervals:", *differences(exp1, six), ""]
+        if len(exp1) > 1:
+            lines += ["Differences outside the intervals:", *differences(exp1, six), ""]
         summary["exp1"] = exp1
         summary["baselines_six"] = base6
         if plots and exp1:
             p = plot(plots / "exp1.png", exp1, six, "Experiment 1: which architecture uses touch")
             if p:
                 summary["plots"].append(p)
+    cpu = {a: pool(arm_records(res, a)) for a in CPU_ARMS if arm_records(res, a)}
+    if cpu:
+        base_lift = {
+            name: {
+                "tasks": {"lift_can": p["tasks"]["lift_can"]},
+                "mean": {**p["tasks"]["lift_can"], "seeds": 1},
+            }
+            for name, p in base6.items()
+            if "lift_can" in p["tasks"]
+        }
+        lines += table(
+            {**cpu, **base_lift},
+            ["lift_can"],
+            "Experiment 1 at CPU scale: lift_can (toy recipe, 4,000 steps)",
+        )
+        if len(cpu) > 1:
+            lines += ["Differences outside the intervals:", *differences(cpu, ["lift_can"]), ""]
+        summary["cpu_lift"] = cpu
     exp2 = {}
     unseen = ["lift_can", "pull_out_key", "insert_hole"]
     for n in EXP2_DEMOS:
@@ -186,7 +206,8 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
         lines += table(
             {**exp2, **base_u}, unseen, "Experiment 2: an unseen sensor (SimOptical2), by demonstrations"
         )
-        lines += ["Differences outside the intervals:", *differences(exp2, unseen), ""]
+        if len(exp2) > 1:
+            lines += ["Differences outside the intervals:", *differences(exp2, unseen), ""]
         summary["exp2"] = exp2
         if plots:
             p = plot(plots / "exp2.png", exp2, unseen, "Experiment 2: unseen sensor, 20 / 50 demonstrations")

@@ -75,6 +75,10 @@ class Run:
     init_missing: tuple[str, ...] = ()
     init_reinit: tuple[str, ...] = ()
     evaluate: bool = True
+    overrides: tuple[
+        tuple[str, str], ...
+    ] = ()  # training config overrides of this run (the CLI's --set wins)
+    eval_episodes: int = 0  # 0: the study's common eval_episodes
 
     @property
     def id(self) -> str:
@@ -148,6 +152,8 @@ def load_study(path: pathlib.Path) -> Study:
                 tuple(r.get("init_missing", ())),
                 tuple(r.get("init_reinit", ())),
                 bool(r.get("evaluate", True)),
+                tuple((str(k), str(v)) for k, v in r.get("set", {}).items()),
+                int(r.get("eval_episodes", 0)),
             )
             runs[run.id] = run
     baselines = {}
@@ -199,7 +205,7 @@ def estimate_minutes(study: Study, run_ids: list[str], measured: list[dict]) -> 
         if i not in study.runs:
             continue
         r = study.runs[i]
-        steps = run_steps(r)
+        steps = run_steps(r, dict(r.overrides))
         s = step_s.get(r.config, sum(every) / len(every)) * steps
         if r.evaluate:
             s += task_s * len(study.datasets[r.dataset].tasks)
@@ -615,8 +621,11 @@ def build_jobs(study: Study, ids: list[str], a: argparse.Namespace) -> list[Job]
                 "data_root": str(work / "data" / r.dataset),
                 "stats": str(work / "stats" / r.dataset),
                 "run_dir": str(work / "runs" / rid),
-                "overrides": overrides,
-                "common": common,
+                "overrides": {**dict(r.overrides), **overrides},
+                "common": {
+                    **common,
+                    "eval_episodes": a.eval_episodes or r.eval_episodes or common["eval_episodes"],
+                },
                 "backend": a.backend,
                 "jobs": a.jobs,
                 "commit": commit,
