@@ -24,7 +24,6 @@ import pathlib
 import sys
 
 from bench_sample_gpu import build_config
-from bench_sample_gpu import make_observation
 from bench_sample_gpu import random_state_on_device
 
 
@@ -82,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     else:
         graphdef, state = random_state_on_device(cfg, jnp.dtype(args.param_dtype))
-    obs = make_observation(cfg, b)
+    from ftp1_jax.testing.fakes import fake_obs
+
+    obs = fake_obs(cfg, b)
     noise = jax.random.normal(jax.random.key(1), (b, h, a))
     prev = rtc_lib.PrevChunk(
         actions=jax.random.normal(jax.random.key(2), (b, h, a)),

@@ -362,6 +362,7 @@ def job_train(a: dict) -> dict:
         "overwrite": "true",
         "seed": str(a["seed"]),
         "data.seed": str(a["seed"]),
+        "eval.every": "0",  # the driver evaluates the export itself, after training
         **a["overrides"],
     }
     if a.get("init_export"):
