@@ -55,6 +55,7 @@ dataset = "tiny"
 seeds = [3]
 init = "pre"
 init_reinit = ["^(?!tactile/)"]
+set = { "logging.log_interval" = 1 }
 """
 
 SETTINGS = [
@@ -103,6 +104,8 @@ def test_sim_research_end_to_end(tmp_path, single_device_xla_flags):
     with tarfile.open(results / "exports" / "pre.tar") as tar:
         assert "export/export.json" in tar.getnames()
     assert arm["steps"] == 2 and arm["seed"] == 3 and arm["init"] == "pre" and arm["batch_size"] == 2
+    # the run's own overrides (study `set`): a loss record every step, where the pretraining run logs only its last
+    assert [s for s, _ in arm["loss_curve"]] == [1, 2] and [s for s, _ in pre["loss_curve"]] == [2]
     assert len(arm["config_hash"]) == 16 and arm["device"].startswith("cpu")
     lift = arm["tasks"]["lift_can"]
     assert lift["episodes"] == 2 and 0 <= lift["successes"] <= 2
