@@ -1,5 +1,5 @@
 """Training configuration: a frozen-dataclass schema, named TOML configs with `base` inheritance, and
-`--a.b=value` command-line overrides parsed by the schema's field types.
+`--a.b=value` command-line overrides parsed by the schema's field types (the engine: `ftp1_jax.shared.cli`).
 
 Named configs live in `configs/train/<name>.toml`. Each file states only what differs from its `base`.
 The `model` and `data` sections are typed by their owners (`ftp1_jax.models.config.ModelConfig` and
@@ -10,16 +10,16 @@ say) may pass other section types to `get_config`.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import importlib
-import json
 import pathlib
-import types
 import typing
 from collections.abc import Mapping
 from collections.abc import Sequence
 from typing import Any
 
+from ftp1_jax.shared import cli as _cli
+from ftp1_jax.shared.cli import ConfigError
+from ftp1_jax.shared.cli import parse_overrides
 from ftp1_jax.shared.configs import config_dir as _locate_config_dir
 from ftp1_jax.shared.presets import PresetError
 from ftp1_jax.shared.presets import is_preset_path
@@ -32,10 +32,6 @@ SECTION_TYPES: dict[str, str] = {
     "model": "ftp1_jax.models.config:ModelConfig",
     "data": "ftp1_jax.data.config:DataConfig",
 }
-
-
-class ConfigError(ValueError):
-    """A config name, field, value or file that the schema rejects."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,209 +238,13 @@ def _load_toml_chain(name: str, config_dir: pathlib.Path) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Typed construction
-
-
-def _is_dataclass_type(tp: Any) -> bool:
-    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def _unknown_field(where: str, key: str, known: Sequence[str]) -> ConfigError:
-    close = difflib.get_close_matches(key, list(known), n=1)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    return ConfigError(f"unknown config field {where + key!r} (known here: {', '.join(known)}).{hint}")
-
-
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    """Check/convert a TOML or JSON value to the annotated type `tp`."""
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if origin is typing.Literal:
-        if value not in typing.get_args(tp):
-            raise ConfigError(f"{where}: expected one of {typing.get_args(tp)}, found {value!r}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, where)
-            except ConfigError as err:
-                errors.append(str(err))
-        raise ConfigError(f"{where}: {value!r} fits none of {tp} ({'; '.join(errors)})")
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list for {tp}, found {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
-        if len(args) != len(value):
-            raise ConfigError(f"{where}: expected {len(args)} items for {tp}, found {value!r}")
-        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-    if _is_dataclass_type(tp):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{where}: expected a table for {tp.__name__}, found {value!r}")
-        return _build_dataclass(tp, value, where + ".")
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, found {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, found {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, found {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, found {value!r}")
-        return value
-    if isinstance(tp, type) and not isinstance(value, tp):
-        raise ConfigError(f"{where}: expected {tp.__name__}, found {value!r}")
-    return value
-
-
-def _build_dataclass(cls: type, values: Mapping[str, Any], where: str) -> Any:
-    fields = _field_types(cls)
-    unknown = [k for k in values if k not in fields]
-    if unknown:
-        raise _unknown_field(where, unknown[0], list(fields))
-    from_dict = getattr(cls, "from_dict", None)
-    if callable(from_dict):  # the owner parses and validates its own values (e.g. variant tables)
-        try:
-            return from_dict(dict(values))
-        except (TypeError, ValueError, KeyError) as err:
-            raise ConfigError(f"{where.rstrip('.') or cls.__name__}: {err}") from err
-    return cls(**{k: _coerce(v, fields[k], where + k) for k, v in values.items()})
-
-
-# ----------------------------------------------------------------------------------------------------
-# Command-line overrides
-
-
-def _parse_cli_value(text: str, tp: Any, where: str) -> Any:
-    """Parse the text of `--where=text` as the annotated type `tp`."""
-    origin = typing.get_origin(tp)
-    if origin is typing.Literal:
-        for choice in typing.get_args(tp):
-            if str(choice) == text:
-                return choice
-        raise ConfigError(f"--{where}={text}: expected one of {typing.get_args(tp)}")
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if text.lower() in ("none", "null") and type(None) in args:
-            return None
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _parse_cli_value(text, arg, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"--{where}={text}: not a valid {tp}")
-    if tp is bool:
-        low = text.lower()
-        if low in ("true", "1", "yes", "on"):
-            return True
-        if low in ("false", "0", "no", "off"):
-            return False
-        raise ConfigError(f"--{where}={text}: expected true or false")
-    if tp is int:
-        try:
-            return int(text.replace("_", ""))
-        except ValueError:
-            raise ConfigError(f"--{where}={text}: expected an integer") from None
-    if tp is float:
-        try:
-            return float(text)
-        except ValueError:
-            raise ConfigError(f"--{where}={text}: expected a number") from None
-    if origin is tuple:
-        if text.startswith("["):
-            try:
-                return json.loads(text)
-            except json.JSONDecodeError as err:
-                raise ConfigError(f"--{where}={text}: invalid JSON list ({err})") from err
-        return [t for t in text.split(",") if t] if text else []
-    if tp is str or tp is Any or tp is pathlib.Path:
-        return text
-    raise ConfigError(f"--{where}: fields of type {tp} cannot be set from the command line")
-
-
-def _field_type_at(path: Sequence[str], schema: Mapping[str, Any]) -> Any:
-    fields: Mapping[str, Any] = schema
-    tp: Any = None
-    for i, key in enumerate(path):
-        if key not in fields:
-            raise _unknown_field(".".join(path[:i]) + ("." if i else ""), key, list(fields))
-        tp = fields[key]
-        if i < len(path) - 1:
-            if not _is_dataclass_type(tp):
-                raise ConfigError(f"config field {'.'.join(path[: i + 1])!r} is a value, not a section")
-            fields = _field_types(tp)
-    if _is_dataclass_type(tp):
-        raise ConfigError(f"config field {'.'.join(path)!r} is a section; set its fields one by one")
-    return tp
-
-
-def parse_overrides(args: Sequence[str]) -> dict[str, str | None]:
-    """`["--a.b=1", "--flag", ...]` -> `{"a.b": "1", "flag": None}`; None marks a bare flag (a boolean field
-    set to true, checked against the schema when applied). Rejects anything else."""
-    out: dict[str, str | None] = {}
-    for arg in args:
-        key, eq, value = arg[2:].partition("=")
-        if not arg.startswith("--") or not key:
-            raise ConfigError(
-                f"expected an override of the form --field=value (or --flag for a boolean field), found {arg!r}"
-            )
-        if key in out:
-            given = "a bare flag" if out[key] is None else repr(out[key])
-            raise ConfigError(f"--{key} given twice ({given} and {repr(value) if eq else 'a bare flag'})")
-        out[key] = value if eq else None
-    return out
+# Construction (the engine: shared/cli.py)
 
 
 def field_type(dotted: str, *, section_types: Mapping[str, type] | None = None) -> Any:
     """The annotated type of the config field at `dotted` (e.g. `"checkpoint.save_interval"` -> int);
     an unknown field or a section is a ConfigError."""
-    return _field_type_at(dotted.split("."), _schema_types(resolve_section_types(section_types)))
-
-
-def _is_bool_field(tp: Any) -> bool:
-    if tp is bool:
-        return True
-    args = typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else ()
-    return bool(args) and all(a in (bool, type(None)) for a in args)
-
-
-def _apply_overrides(
-    raw: dict[str, Any], overrides: Mapping[str, str | None], schema: Mapping[str, Any]
-) -> dict[str, Any]:
-    for dotted, text in overrides.items():
-        path = dotted.split(".")
-        tp = _field_type_at(path, schema)
-        if text is None and not _is_bool_field(tp):
-            raise ConfigError(
-                f"--{dotted} has no value, but {dotted!r} is a {getattr(tp, '__name__', tp)} field, not a "
-                f"boolean; write --{dotted}=VALUE"
-            )
-        node = raw
-        for key in path[:-1]:
-            node = node.setdefault(key, {})
-        node[path[-1]] = True if text is None else _parse_cli_value(text, tp, dotted)
-    return raw
+    return _cli.field_type_at(dotted.split("."), _schema_types(resolve_section_types(section_types)))
 
 
 def get_config(
@@ -467,13 +267,13 @@ def get_config(
         raise ConfigError(f"{where}: sets name={raw['name']!r}; the name is the file stem")
     resolved = resolve_section_types(section_types)
     schema = _schema_types(resolved)
-    raw = _apply_overrides(raw, overrides or {}, schema)
+    raw = _cli.apply_overrides(raw, overrides or {}, schema)
     for section in resolved:
         raw.setdefault(section, {})
     unknown = [k for k in raw if k not in schema]
     if unknown:
-        raise _unknown_field("", unknown[0], list(schema))
-    kwargs = {k: _coerce(v, schema[k], k) for k, v in raw.items()}
+        raise _cli.unknown_field("", unknown[0], list(schema))
+    kwargs = {k: _cli.coerce(v, schema[k], k) for k, v in raw.items()}
     return TrainConfig(**kwargs)
 
 
@@ -492,19 +292,6 @@ def parse_cli(
     return get_config(name, overrides, section_types=section_types, config_dir=config_dir)
 
 
-def _to_jsonable(obj: Any) -> Any:
-    to_dict = getattr(obj, "to_dict", None)
-    if callable(to_dict) and not isinstance(obj, type):
-        return _to_jsonable(to_dict())
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): _to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_to_jsonable(v) for v in obj]
-    return obj
-
-
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     """The resolved config as JSON-able nested dicts (saved beside every checkpoint)."""
-    return _to_jsonable(config)
+    return _cli.to_jsonable(config)
