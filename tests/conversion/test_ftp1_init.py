@@ -77,3 +77,35 @@ def test_trainer_loader_matches_and_merges(setup):
     assert "llm/layers/experts/action/pre_ffw_norm/modulation/kernel" in taken
     assert taken["llm/layers/experts/action/pre_ffw_norm/modulation/kernel"].shape == (4, 128, 192)
     assert "action_in_proj/kernel" in kept_fresh
+
+
+def test_every_config_from_pi05_alone_lets_the_new_parts_start_fresh(setup):
+    """A training config that starts from the pi0.5 checkpoint alone names (init.allow_missing / init.reinit) every
+    parameter pi0.5 lacks, or the trainer refuses to start: checked on the tiny fixture at each config's variant."""
+    from ftp1_jax.models.loading import param_shapes
+    from ftp1_jax.shared import params_io
+    from ftp1_jax.training import config as train_config
+    from ftp1_jax.training import weights
+
+    fixture, tiny, _source = setup
+    names = []
+    for name in train_config.available_configs():
+        run = train_config.get_config(name)
+        if not run.init.pi05_checkpoint or run.init.ftp1_checkpoint or run.init.t3_checkpoint:
+            continue
+        names.append(name)
+        m = run.model
+        cfg = tiny.replace(
+            variant=m.variant,
+            adarms_state_input=m.adarms_state_input,
+            tactile_sensors=tiny.tactile_sensors if m.has_tactile else (),
+            lora=m.lora,
+        )
+        loaded = ftp1_init.load_pi05_params(fixture / "checkpoint" / "params", cfg)
+        fresh_tree = params_io.unflatten(param_shapes(cfg))
+        taken, kept_fresh = weights.merge_pretrained(fresh_tree, {"pi05_checkpoint": loaded}, run.init)
+        assert "llm/layers/experts/vlm/q_einsum/w" in taken, name
+        assert ("state_encoder/fc1/kernel" in kept_fresh) == m.proprio_in_adarms, name
+    assert {"pi05", "pi05_finetune_lora", "tactile_vla", "ftp_pi05", "ftp1_pretrain", "ntp1_pretrain"} <= set(
+        names
+    )

@@ -8,10 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 from sampler_reference import sampler_variants
 
 from ftp1_jax.models import attention
+from ftp1_jax.models import ftp1_parts
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import param_shapes
 from ftp1_jax.models.loading import random_model
 from ftp1_jax.testing.fakes import fake_obs
 from ftp1_jax.tools.param_count import count_params
@@ -128,6 +131,57 @@ def test_baseline_variants_run(name):
     assert ("tactile" in model.llm.expert_names) is False
 
 
+def test_tactile_parts_own_the_tactile_path():
+    """The VLA's ``tactile`` submodule is the encoder bank (parameters at the bank's paths) plus, for tactile_vla,
+    the projection into the VLM width at ``tactile/to_vlm``; its tokens are the bank's, projected on valid slots."""
+    cfg = get_model_config("tactile_vla_debug")
+    model = random_model(cfg, seed=2)
+    assert isinstance(model.tactile, ftp1_parts.TactileParts)
+    shapes = {"/".join(p): tuple(v.shape) for p, v in param_shapes(cfg).items()}
+    assert shapes["tactile/to_vlm/kernel"] == (cfg.tactile_width, cfg.vlm.width)
+    assert not any(p.startswith("tactile_to_vlm/") for p in shapes)
+    bank_paths = {"/".join(p) for p in param_shapes(cfg.replace(variant="ftp1")) if p[0] == "tactile"}
+    assert bank_paths == {
+        p for p in shapes if p.startswith("tactile/") and not p.startswith("tactile/to_vlm/")
+    }
+    obs = fake_obs(cfg, present={"TinyTaxel": [True, False]})
+    tokens, valid = jax.jit(model.tactile.tokens)(obs)
+    bank_tokens, bank_valid = jax.jit(lambda o: model.tactile(o.tactile))(obs)
+    np.testing.assert_array_equal(np.asarray(valid), np.asarray(bank_valid))
+    projected = np.asarray(model.tactile.to_vlm(bank_tokens))
+    expected = np.where(np.asarray(valid)[..., None], projected, 0)
+    np.testing.assert_allclose(np.asarray(tokens), expected, rtol=1e-6, atol=1e-6)
+    assert tokens.shape == (2, 48, cfg.vlm.width) and np.abs(expected).max() > 1e-3
+    no_touch = dataclasses.replace(obs, tactile={})
+    empty, empty_valid = model.tactile.tokens(no_touch)
+    assert empty.shape == (2, 48, cfg.vlm.width) and not np.asarray(empty_valid).any()
+    assert not np.asarray(empty).any()
+    with pytest.raises(ValueError, match="variant 'pi05' has no tactile path"):
+        ftp1_parts.TactileParts(get_model_config("pi05_ftp1_debug"), rngs=nnx.Rngs(0))
+
+
+def test_proprio_condition_is_the_state_half_then_the_time_half(ftp1):
+    """[LN(mean_T state_encoder(state)) | LN(time)] with affine-free LayerNorms; a model without it refuses."""
+    model, cfg = ftp1
+    obs = fake_obs(cfg, seed=4)
+    time_cond = jax.random.normal(jax.random.key(3), (3, 2, cfg.action_expert.width))  # [steps, B, W]
+    cond = np.asarray(model.proprio_condition(obs, time_cond))
+    w = cfg.action_expert.width
+    assert cond.shape == (3, 2, 2 * w)
+
+    def layer_norm(x):
+        x = np.asarray(x, np.float64)
+        return (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-5)
+
+    state = np.asarray(model.state_encoder(obs.state)).mean(axis=1)  # [B, W]
+    np.testing.assert_allclose(cond[..., :w], np.broadcast_to(layer_norm(state), (3, 2, w)), atol=1e-4)
+    np.testing.assert_allclose(cond[..., w:], layer_norm(time_cond), atol=1e-4)
+    with pytest.raises(ValueError, match="no state encoder in its adaRMS condition"):
+        random_model(get_model_config("pi05_debug")).proprio_condition(
+            fake_obs(get_model_config("pi05_debug")), time_cond
+        )
+
+
 def test_released_parameter_count():
     total, per_module = count_params(get_model_config("ftp1_released"))
     assert total == 3642360936
@@ -154,8 +208,6 @@ def test_sensor_adds_its_tokenizer_parameters():
 
 def test_bfloat16_config_computes_the_tactile_path_in_bfloat16(ftp1):
     """cfg.dtype reaches the tactile bank (T3 encoders, trunk, unified_proj): bf16 tokens close to float32's."""
-    from flax import nnx
-
     model32, cfg = ftp1
     cfg16 = cfg.replace(dtype="bfloat16")
     model16 = nnx.merge(nnx.graphdef(random_model(cfg16)), nnx.state(model32))  # same float32 parameters

@@ -29,7 +29,6 @@ FRESH = (
     r"llm/final_norms/tactile/.*",
     r"action_in_proj/.*",
     r"action_out_proj/.*",
-    r"tactile_to_vlm/.*",
 )
 
 

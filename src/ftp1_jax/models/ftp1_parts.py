@@ -1,11 +1,15 @@
-"""FTP-1's additions to the VLA: the tactile encoder bank (48 MTTS slots) and proprioception through adaRMS.
+"""FTP-1's additions to the VLA: the tactile path (48 MTTS slot tokens) and proprioception through adaRMS.
 
-- ``ftp1``: tactile tokens feed a third (tactile) expert; the action expert's adaRMS condition is
-  ``[LN(mean_T state_encoder(state)) | LN(time condition)]`` (width 2·W_a; LayerNorms without affine, eps 1e-5).
-- ``tactile_vla``: the same tactile tokens, projected to the VLM width, join the prefix (no tactile expert).
+- ``ftp1``: :class:`TactileParts` tokens feed a third (tactile) expert; the action expert's adaRMS condition is
+  ``[LN(mean_T state_encoder(state)) | LN(time condition)]`` (:func:`proprio_condition`; width 2·W_a; LayerNorms
+  without affine, eps 1e-5).
+- ``tactile_vla``: the same tactile tokens, projected to the VLM width by ``TactileParts.to_vlm``, join the prefix
+  (no tactile expert).
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -13,12 +17,16 @@ from flax import nnx
 
 from ftp1_jax.embodiment.schema import unique_sensors
 from ftp1_jax.models import tactile as tactile_lib
+from ftp1_jax.models.observation import Observation
 from ftp1_jax.models.tactile_encoders import StateEncoder
+
+if TYPE_CHECKING:  # annotations only: ModelConfig.create builds the VLA, which imports this module
+    from ftp1_jax.models.config import ModelConfig
 
 PROPRIO_LN_EPS = 1e-5
 
 
-def bank_config(cfg) -> tactile_lib.TactileBankConfig:
+def bank_config(cfg: ModelConfig) -> tactile_lib.TactileBankConfig:
     """The tactile bank geometry of a ModelConfig (encoders from ``cfg.tactile_sensors``, T3 sizes from
     ``cfg.t3_encoder`` / ``cfg.t3_trunk``)."""
     return tactile_lib.TactileBankConfig(
@@ -32,41 +40,48 @@ def bank_config(cfg) -> tactile_lib.TactileBankConfig:
     )
 
 
-def build_tactile_parts(cfg, rngs: nnx.Rngs) -> dict[str, nnx.Module]:
-    """The VLA's tactile submodules, in creation order: ``tactile`` (encoder bank), ``state_encoder`` and, for
-    tactile_vla, ``tactile_to_vlm``. The VLA assigns them itself (their parameter paths are these names)."""
-    # Compute in the model dtype (bfloat16 for the GPU configs); parameters stay float32 like every other module.
-    parts: dict[str, nnx.Module] = {
-        "tactile": tactile_lib.TactileEncoderBank(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
-    }
-    parts["state_encoder"] = build_state_encoder(cfg, rngs)
-    if cfg.variant == "tactile_vla":
-        parts["tactile_to_vlm"] = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs)
-    return parts
+class TactileParts(tactile_lib.TactileEncoderBank):
+    """The VLA's tactile path (FTP-1 and Tactile-VLA): the encoder bank of ``bank_config(cfg)``, computing in the
+    model dtype with float32 parameters, plus for ``tactile_vla`` the projection ``to_vlm`` (D_t -> W_vlm).
+
+    The VLA holds it as ``tactile``, so the bank's parameters keep their paths (``tactile/encoders/<key>/...``,
+    ``tactile/area_embedding``, ``tactile/unified_proj``, ``tactile/shared_image_trunk``) and the projection is
+    ``tactile/to_vlm/{kernel (D_t, W_vlm), bias}``.
+    """
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        if not cfg.has_tactile:
+            raise ValueError(
+                f"TactileParts: variant {cfg.variant!r} has no tactile path (ftp1 or tactile_vla)"
+            )
+        super().__init__(bank_config(cfg), dtype=jnp.dtype(cfg.dtype), rngs=rngs)
+        self.into_prefix = cfg.variant == "tactile_vla"
+        self.to_vlm = nnx.Linear(cfg.tactile_width, cfg.vlm.width, rngs=rngs) if self.into_prefix else None
+
+    @property
+    def out_width(self) -> int:
+        """Width D of ``tokens``' output: the VLM width for tactile_vla, else the token width D_t."""
+        return self.to_vlm.out_features if self.into_prefix else self.config.token_dim
+
+    def tokens(self, obs: Observation) -> tuple[jax.Array, jax.Array]:
+        """The 48 slot tokens [B, 48, D] (D = ``out_width``) and their validity [B, 48] bool of ``obs.tactile``;
+        invalid slots are exactly 0, and an observation without tactile groups gives 48 invalid zero slots."""
+        groups = dict(obs.tactile)
+        if not groups:
+            b, s = obs.batch_size, self.config.num_slots
+            return jnp.zeros((b, s, self.out_width), self.dtype), jnp.zeros((b, s), bool)
+        tokens, valid = self(groups)
+        if self.into_prefix:
+            tokens = jnp.where(valid[..., None], self.to_vlm(tokens), 0)
+        return tokens, valid
 
 
-def build_state_encoder(cfg, rngs: nnx.Rngs) -> StateEncoder:
-    """FTP-1's Fourier state MLP feeding the adaRMS condition (also a pi05 model's with ``adarms_state_input``)."""
+def build_state_encoder(cfg: ModelConfig, rngs: nnx.Rngs) -> StateEncoder:
+    """FTP-1's Fourier state MLP feeding the adaRMS condition (also a pi05 model's with ``adarms_state_input``):
+    state [..., S] -> [..., W_a], S = ``cfg.state_dim`` (default the action dim)."""
     return StateEncoder(
         cfg.state_dim or cfg.action_dim, cfg.action_expert.width, fourier_dim=cfg.fourier_dim, rngs=rngs
     )
-
-
-def tactile_tokens(model: nnx.Module, obs) -> tuple[jax.Array, jax.Array]:
-    """The 48 slot tokens [B, 48, D] (D_t, or the VLM width for tactile_vla) and their validity [B, 48]."""
-    groups = dict(obs.tactile)
-    if not groups:
-        b = obs.batch_size
-        width = model.cfg.tactile_width
-        tokens, valid = (
-            jnp.zeros((b, tactile_lib.NUM_TACTILE_SLOTS, width)),
-            jnp.zeros((b, tactile_lib.NUM_TACTILE_SLOTS), bool),
-        )
-    else:
-        tokens, valid = model.tactile(groups)
-    if model.cfg.variant == "tactile_vla":
-        tokens = jnp.where(valid[..., None], model.tactile_to_vlm(tokens), 0)
-    return tokens, valid
 
 
 def _layer_norm(x: jax.Array) -> jax.Array:
@@ -75,10 +90,14 @@ def _layer_norm(x: jax.Array) -> jax.Array:
     return (x - mean) * jax.lax.rsqrt(var + PROPRIO_LN_EPS)
 
 
-def proprio_condition(model: nnx.Module, obs, time_cond: jax.Array) -> jax.Array:
-    """[LN(mean over time of state_encoder(state)) | LN(time_cond)]: state [B, S] or [B, T, S], time_cond
-    [..., B, W_a] (leading axes, e.g. sampler steps, share the state half) -> [..., B, 2·W_a]."""
-    state = obs.state if obs.state.ndim == 3 else obs.state[:, None, :]
-    state_emb = _layer_norm(jnp.mean(model.state_encoder(state.astype(jnp.float32)), axis=1))
+def proprio_condition(state_features: jax.Array, time_cond: jax.Array) -> jax.Array:
+    """[LN(mean over time of state_features) | LN(time_cond)]: state_features [B, T, W_a] (the state encoder's
+    output), time_cond [..., B, W_a] (leading axes, e.g. sampler steps, share the state half) -> [..., B, 2·W_a]
+    float32."""
+    if state_features.ndim != 3:
+        raise ValueError(
+            f"proprio_condition: expected state features [B, T, W], found shape {tuple(state_features.shape)}"
+        )
+    state_emb = _layer_norm(jnp.mean(state_features.astype(jnp.float32), axis=1))
     state_emb = jnp.broadcast_to(state_emb, time_cond.shape[:-1] + state_emb.shape[-1:])
     return jnp.concatenate([state_emb, _layer_norm(time_cond.astype(jnp.float32))], axis=-1)

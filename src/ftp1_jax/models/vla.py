@@ -99,20 +99,10 @@ class VLA(nnx.Module):
             self.rtc_prefix_embed = nnx.Param(
                 jax.random.normal(rngs.params(), (act.width,), jnp.float32) * 0.02
             )
-        self._init_tactile(rngs)
-
-    def _init_tactile(self, rngs: nnx.Rngs) -> None:
-        """Tactile encoders and proprioception (FTP-1 / Tactile-VLA; the state encoder alone for a pi05 model
-        with ``adarms_state_input``); see ``ftp1_parts.py``."""
-        if not self.cfg.has_tactile:
-            if self.cfg.proprio_in_adarms:
-                self.state_encoder = ftp1_parts.build_state_encoder(self.cfg, rngs)
-            return
-        parts = ftp1_parts.build_tactile_parts(self.cfg, rngs)
-        self.tactile = parts["tactile"]
-        self.state_encoder = parts["state_encoder"]
-        if "tactile_to_vlm" in parts:
-            self.tactile_to_vlm = parts["tactile_to_vlm"]
+        if cfg.has_tactile:  # built before the state encoder (the order the parameters are drawn in)
+            self.tactile = ftp1_parts.TactileParts(cfg, rngs=rngs)
+        if cfg.proprio_in_adarms:
+            self.state_encoder = ftp1_parts.build_state_encoder(cfg, rngs)
 
     # --- layout ----------------------------------------------------------------------------------------------------
     @property
@@ -142,7 +132,7 @@ class VLA(nnx.Module):
             tokens.append(t)
             valid.append(jnp.broadcast_to(masks[key][:, None], t.shape[:2]))
         if self.cfg.variant == "tactile_vla":
-            t, v = ftp1_parts.tactile_tokens(self, obs)
+            t, v = self.tactile.tokens(obs)
             tokens.append(t.astype(tokens[0].dtype))
             valid.append(v)
         if obs.tokenized_prompt is not None:
@@ -156,7 +146,7 @@ class VLA(nnx.Module):
         """FTP-1: the 48 MTTS slot tokens, block 1 (None for variants without a tactile expert)."""
         if self.cfg.variant != "ftp1":
             return None
-        tokens, valid = ftp1_parts.tactile_tokens(self, obs)
+        tokens, valid = self.tactile.tokens(obs)
         return attention.Segment.create(tokens, valid, np.ones(tokens.shape[1], np.int32))
 
     @at.typecheck
@@ -164,6 +154,17 @@ class VLA(nnx.Module):
         """adaRMS variants: swish(time_mlp_out(swish(time_mlp_in(sincos(t))))), timestep [B] -> [B, W_a]."""
         emb = posemb_sincos(timestep, self.cfg.action_expert.width, min_period=4e-3, max_period=4.0)
         return nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(emb))))
+
+    def proprio_condition(self, obs: Observation, time_cond: jax.Array) -> jax.Array:
+        """``cfg.proprio_in_adarms``: [LN(mean_T state_encoder(state)) | LN(time_cond)] (``ftp1_parts``); state
+        [B, S] or [B, T, S], time_cond [..., B, W_a] (leading axes share the state half) -> [..., B, 2·W_a]."""
+        if not self.cfg.proprio_in_adarms:
+            raise ValueError(
+                f"proprio_condition: this {self.cfg.variant} model has no state encoder in its adaRMS condition "
+                "(model.adarms_state_input)"
+            )
+        state = obs.state if obs.state.ndim == 3 else obs.state[:, None, :]
+        return ftp1_parts.proprio_condition(self.state_encoder(state.astype(jnp.float32)), time_cond)
 
     @at.typecheck
     def time_condition(
@@ -174,7 +175,7 @@ class VLA(nnx.Module):
             return None
         cond = self.time_embedding(timestep)
         if self.cfg.proprio_in_adarms:
-            cond = ftp1_parts.proprio_condition(self, obs, cond)
+            cond = self.proprio_condition(obs, cond)
         return cond
 
     @at.typecheck
@@ -194,7 +195,7 @@ class VLA(nnx.Module):
         emb = self.time_embedding(times)  # [S, W]
         cond = jnp.broadcast_to(emb[:, None, :], (times.shape[0], b, emb.shape[-1]))
         if self.cfg.proprio_in_adarms:
-            cond = ftp1_parts.proprio_condition(self, obs, cond)
+            cond = self.proprio_condition(obs, cond)
         return self.llm.ada_modulation("action", cond)
 
     def _action_tokens(self, noisy_actions: jax.Array, prefix_len: jax.Array | None) -> jax.Array:
