@@ -94,26 +94,25 @@ def test_parity_tool_on_another_fixture(folder, tmp_path):
 
 def test_history_frames(folder):
     from ftp1_jax.data.sample import SampleSpec
-    from ftp1_jax.data.sample import build_raw_sample
+    from ftp1_jax.data.sample import read_example
     from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
     r = ZarrEpisodeReader(folder / "data" / "Two" / "x.zarr")
     spec = SampleSpec(action_horizon=4, state_history=(2,), image_history=(1,), tactile_history=(3,))
-    s = build_raw_sample(r, 0, 1, spec)
-    assert s.state.shape == (2, 120) and s.tactile["left_tactile_atimini45"].shape == (2, 1, 6)
-    assert set(s.images) == {
-        "camera_ego_rgb_0",
-        "camera_ego_rgb_1",
-        "left_wrist_camera_rgb_0",
-        "left_wrist_camera_rgb_1",
+    s = read_example(r, 0, 1, spec)
+    tip = "tactile/left_tactile_atimini45"
+    assert s["state"].shape == (2, 120) and s[tip].shape == (2, 1, 6)
+    assert {k for k in s if k.startswith("images/")} == {
+        "images/camera_ego_rgb_0",
+        "images/camera_ego_rgb_1",
+        "images/left_wrist_camera_rgb_0",
+        "images/left_wrist_camera_rgb_1",
     }
-    now = build_raw_sample(r, 0, 1, SampleSpec(action_horizon=4))
-    np.testing.assert_allclose(s.state[-1], now.state[0])
-    np.testing.assert_array_equal(s.images["camera_ego_rgb_1"], now.images["camera_ego_rgb_0"])
-    first = build_raw_sample(r, 0, 0, SampleSpec(action_horizon=4))  # history clipped to the episode start
-    np.testing.assert_array_equal(
-        s.tactile["left_tactile_atimini45"][0], first.tactile["left_tactile_atimini45"][0]
-    )
+    now = read_example(r, 0, 1, SampleSpec(action_horizon=4))
+    np.testing.assert_allclose(s["state"][-1], now["state"][0])
+    np.testing.assert_array_equal(s["images/camera_ego_rgb_1"], now["images/camera_ego_rgb_0"])
+    first = read_example(r, 0, 0, SampleSpec(action_horizon=4))  # history clipped to the episode start
+    np.testing.assert_array_equal(s[tip][0], first[tip][0])
 
 
 def test_cli_parsing():

@@ -70,7 +70,7 @@ def test_normalised_values_match_stats(sources):
     s = src[5]
     raw = src.raw(5)
     mean, std = src.stats[0].params["actions"]["mean"], src.stats[0].params["actions"]["std"]
-    np.testing.assert_allclose(s["actions"], np.clip((raw.actions - mean) / std, -10, 10), atol=1e-5)
+    np.testing.assert_allclose(s["actions"], np.clip((raw["actions"] - mean) / std, -10, 10), atol=1e-5)
 
 
 def test_deterministic_and_resumable(light_sources):

@@ -17,6 +17,7 @@ from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.generate import write_synthetic_dataset
 from ftp1_jax.data.loader import make_train_iterator
 from ftp1_jax.data.norm_stats import compute_norm_stats
+from ftp1_jax.data.normalize import group_names
 from ftp1_jax.data.pipeline import make_sources
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.batch import TokenizingIterator
@@ -83,14 +84,14 @@ def served_observation(source, index: int) -> dict:
     raw = source.raw(index)  # the robot's own unified state and the groups' slots, sensors and types
     obs = {
         "images/camera_main_rgb": reader.read_range("camera_main_rgb", frame, frame + 1)[0],
-        "state": raw.state[-1],
+        "state": raw["state"][-1],
         "prompt": str(reader.read_range("sub_task_instruction", frame, frame + 1)[0]),
     }
-    for name in raw.tactile:
+    for name in group_names(raw):
         side, _, group = name.split("_", 2)
         obs[f"tactile/{name}"] = reader.read_range(f"{side}_tactile_data_{group}", frame, frame + 1)[0]
-        obs[f"tactile_area/{name}"] = raw.tactile_function_area[name]
-        obs[f"tactile_sensor/{name}"] = raw.tactile_sensor[name]
+        obs[f"tactile_area/{name}"] = raw[f"tactile_area/{name}"]
+        obs[f"tactile_sensor/{name}"] = raw[f"tactile_sensor/{name}"]
     return obs
 
 
@@ -131,7 +132,7 @@ def test_a_served_frame_gives_the_training_steps_model_inputs(setup):
         assert sorted(served.tactile) == sorted(s.key for s in cfg.tactile_sensors)
         # the outputs invert the pipeline's normalisation: the recorded chunk comes back in raw units
         raw = source.raw(index)
-        np.testing.assert_array_equal(unified_state, raw.state[-1])
+        np.testing.assert_array_equal(unified_state, raw["state"][-1])
         back = policy.robot_actions(np.asarray(batch["actions"][0]), unified_state)
-        np.testing.assert_allclose(back, raw.actions, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(back, raw["actions"], rtol=1e-5, atol=1e-5)
     assert str(batch["prompt"][0]).startswith(f"[{DOMAIN}] ")

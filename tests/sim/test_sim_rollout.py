@@ -182,7 +182,9 @@ def test_generated_episode_reads_through_the_data_pipeline(sim, tmp_path):
     """The sample the data pipeline builds from a sim episode has the state the harness feeds the policy and
     actions that the harness executes back into the same wrist motion."""
     from ftp1_jax.data.sample import SampleSpec
-    from ftp1_jax.data.sample import build_raw_sample
+    from ftp1_jax.data.sample import read_example
+    from ftp1_jax.data.sample import sample_transforms
+    from ftp1_jax.data.transforms import apply
     from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
     api.generate(
@@ -196,24 +198,25 @@ def test_generated_episode_reads_through_the_data_pipeline(sim, tmp_path):
     )
     r = ZarrEpisodeReader(tmp_path / "pull_out_key.zarr")
     step = 20
-    s = build_raw_sample(r, 0, step, SampleSpec(action_horizon=8, image_size=(32, 32)), domain_name="sim")
+    spec = SampleSpec(action_horizon=8, image_size=(32, 32))
+    s = apply(sample_transforms(spec, "sim").inputs, read_example(r, 0, step, spec))
     wrist = r.read("right_arm_joints", 0, slice(step, step + 8)).astype(np.float64)
     opening = float(r.read("right_hand_joints", 0, step)[0])
     expected = rollout.unified_state(wrist[0], opening)
-    np.testing.assert_allclose(np.asarray(s.state).reshape(-1, 120)[-1], expected, atol=1e-6)
-    np.testing.assert_allclose(s.actions[:, 0:3], wrist - wrist[0], atol=1e-6)
-    assert s.actions[3, rollout.GRIPPER_DIM] == pytest.approx(
+    np.testing.assert_allclose(np.asarray(s["state"]).reshape(-1, 120)[-1], expected, atol=1e-6)
+    np.testing.assert_allclose(s["actions"][:, 0:3], wrist - wrist[0], atol=1e-6)
+    assert s["actions"][3, rollout.GRIPPER_DIM] == pytest.approx(
         float(r.read("right_hand_joints", 0, step + 3)[0]), abs=1e-6
     )
-    mask = s.action_mask[0]
+    mask = s["action_mask"][0]
     assert set(np.flatnonzero(mask).tolist()) == {*range(0, 12), 44}
-    assert s.tactile_sensor == {
-        "right_tactile_gelsight": "SimGelSight",
-        "right_tactile_wristft": "SimWristFT",
+    assert {k: v for k, v in s.items() if k.startswith("tactile_sensor/")} == {
+        "tactile_sensor/right_tactile_gelsight": "SimGelSight",
+        "tactile_sensor/right_tactile_wristft": "SimWristFT",
     }
-    assert s.tactile["right_tactile_gelsight"].shape[-3:] == (224, 224, 3)
-    np.testing.assert_array_equal(s.tactile_function_area["right_tactile_wristft"], [15])
-    assert s.prompt == "pull the key out of the slot."
+    assert s["tactile/right_tactile_gelsight"].shape[-3:] == (224, 224, 3)
+    np.testing.assert_array_equal(s["tactile_area/right_tactile_wristft"], [15])
+    assert s["prompt"] == "pull the key out of the slot."
 
 
 def test_the_projects_own_sim_data_loads_without_a_sensor_warning(sim, tmp_path, caplog):
@@ -223,8 +226,10 @@ def test_the_projects_own_sim_data_loads_without_a_sensor_warning(sim, tmp_path,
     import logging
 
     from ftp1_jax.data.sample import SampleSpec
-    from ftp1_jax.data.sample import build_raw_sample
+    from ftp1_jax.data.sample import read_example
     from ftp1_jax.data.sample import reset_sensor_warnings
+    from ftp1_jax.data.sample import sample_transforms
+    from ftp1_jax.data.transforms import apply
     from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
     api.generate("lift_can", SENSORS, episodes=1, out_dir=tmp_path, seed=0, batch_size=B, sim=sim)
@@ -233,9 +238,9 @@ def test_the_projects_own_sim_data_loads_without_a_sensor_warning(sim, tmp_path,
     with caplog.at_level(logging.WARNING, logger="ftp1_jax.data"):
         for size in ((16, 16), (224, 224)):
             spec = SampleSpec(action_horizon=8, image_size=(32, 32), tactile_image_size=size)
-            s = build_raw_sample(r, 0, 5, spec, domain_name="Sim_lift_can")
-            assert s.tactile["right_tactile_gelsight"].shape[-3:] == (*size, 3)
-            assert s.tactile["right_tactile_taxel12x32"].shape[-2:] == (12, 32)
+            s = apply(sample_transforms(spec, "Sim_lift_can").inputs, read_example(r, 0, 5, spec))
+            assert s["tactile/right_tactile_gelsight"].shape[-3:] == (*size, 3)
+            assert s["tactile/right_tactile_taxel12x32"].shape[-2:] == (12, 32)
     assert [m.getMessage() for m in caplog.records if m.name.startswith("ftp1_jax")] == []
 
 

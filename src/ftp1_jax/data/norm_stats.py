@@ -31,8 +31,8 @@ from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.normalize import IMAGE_PREPROCESS
 from ftp1_jax.data.normalize import NormStats
+from ftp1_jax.data.normalize import group_names
 from ftp1_jax.data.normalize import stats_file_names
-from ftp1_jax.data.sample import RawSample
 from ftp1_jax.data.source import DomainSource
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.shared.files import atomic_write_text
@@ -129,7 +129,7 @@ class Reservoir:
 
 
 class StatsAccumulator:
-    """Streams raw samples of one norm domain into FTP-1-format statistics."""
+    """Streams un-normalised examples of one norm domain into FTP-1-format statistics."""
 
     def __init__(self, norm_type: str = "zscore", *, reservoir: int = 100_000, seed: int = 0):
         if norm_type not in ("zscore", "quantile"):
@@ -149,14 +149,17 @@ class StatsAccumulator:
             )
         return self.acc[key]
 
-    def add(self, raw: RawSample) -> None:
-        """Add one sample's state rows, masked action rows and tactile arrays."""
-        self._get("state", (raw.state.shape[-1],)).update(raw.state)
-        self._get("actions", (raw.actions.shape[-1],)).update(raw.actions, raw.action_mask)
-        for name, arr in raw.tactile.items():
-            ttype = raw.tactile_type[name]
+    def add(self, example: dict[str, Any]) -> None:
+        """Add one un-normalised flat example's (``DomainSource.raw``) ``state`` (T, 120) rows, ``actions``
+        (H, 120) rows where ``action_mask`` (H, 120) is 1, and ``tactile/<group>`` (T, N, *D) arrays."""
+        state, actions = example["state"], example["actions"]
+        self._get("state", (state.shape[-1],)).update(state)
+        self._get("actions", (actions.shape[-1],)).update(actions, example["action_mask"])
+        for name in group_names(example):
+            arr = example[f"tactile/{name}"]
+            ttype = example[f"tactile_type/{name}"]
             shape = tuple(arr.shape[2:])
-            key = TactileSensor(raw.tactile_sensor[name], ttype, shape).key
+            key = TactileSensor(example[f"tactile_sensor/{name}"], ttype, shape).key
             self.kinds[key] = ttype
             if ttype == "binary":
                 continue
@@ -217,12 +220,12 @@ def tactile_input_config(data_config: DataConfig) -> dict[str, dict[str, Any]]:
         raw = src.raw(0)
         out[entry.name] = {
             k: {
-                "shape": list(v.shape),
-                "function_areas": raw.tactile_function_area[k].tolist(),
-                "sensor": raw.tactile_sensor[k],
-                "type": raw.tactile_type[k],
+                "shape": list(raw[f"tactile/{k}"].shape),
+                "function_areas": raw[f"tactile_area/{k}"].tolist(),
+                "sensor": raw[f"tactile_sensor/{k}"],
+                "type": raw[f"tactile_type/{k}"],
             }
-            for k, v in raw.tactile.items()
+            for k in group_names(raw)
         }
     return out
 

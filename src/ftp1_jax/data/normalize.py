@@ -315,40 +315,45 @@ def unnormalize_array(y: np.ndarray, params: Any, norm_type: str) -> np.ndarray:
     return x
 
 
-# ------------------------------------------------------------------ samples
-def tactile_stats_key(name: str, sample: dict, stats: NormStats) -> str | None:
-    """Key of ``stats.params['tactile']`` for tactile entry ``name``: the name itself, else
-    ``<sensor>_<type>_<per-area shape>``; None if neither is present."""
+# ------------------------------------------------------------------ examples
+def group_names(example: dict[str, Any]) -> list[str]:
+    """The tactile group names of a flat example (its ``tactile/<group>`` keys), sorted."""
+    return sorted(k.split("/", 1)[1] for k in example if k.startswith("tactile/"))
+
+
+def tactile_stats_key(name: str, example: dict, stats: NormStats) -> str | None:
+    """Key of ``stats.params['tactile']`` for tactile group ``name`` of a flat example (``data.transforms``):
+    the name itself, else ``<sensor>_<type>_<per-area shape>`` (from ``tactile_sensor/<name>``,
+    ``tactile_type/<name>`` and the shape of ``tactile/<name>`` (T, N, *D), or (B, T, N, *D) when
+    ``tactile_area/<name>`` is (B, N)); None if neither is present."""
     tac = stats.params.get("tactile", {})
     if name in tac:
         return name
-    sensor = sample.get("tactile_sensor", {}).get(name)
-    ttype = sample.get("tactile_type", {}).get(name)
-    areas = sample.get("tactile_function_area", {}).get(name)
+    sensor = example.get(f"tactile_sensor/{name}")
+    ttype = example.get(f"tactile_type/{name}")
+    areas = example.get(f"tactile_area/{name}")
     if sensor is None or ttype is None:
         return None
-    arr = np.asarray(sample["tactile"][name])
+    arr = np.asarray(example[f"tactile/{name}"])
     lead = 1 + (np.asarray(areas).ndim if areas is not None else 1)
     key = TactileSensor(str(sensor), str(ttype), arr.shape[lead:]).key
     return key if key in tac else None
 
 
-def _apply(sample: dict, stats: NormStats, inverse: bool) -> dict:
-    out = dict(sample)
+def _apply(example: dict, stats: NormStats, inverse: bool) -> dict:
+    out = dict(example)
     for key in stats.data_dim:
-        if key not in sample:
-            continue
         if key == "tactile":
-            tac = dict(sample["tactile"])
-            for name, arr in sample["tactile"].items():
-                skey = tactile_stats_key(name, sample, stats)
+            for name in group_names(example):
+                arr = example[f"tactile/{name}"]
+                skey = tactile_stats_key(name, example, stats)
                 if skey is None:
                     raise DataError(
-                        f"no tactile norm stats for {name!r} (sensor {sample.get('tactile_sensor', {}).get(name)!r}, "
-                        f"type {sample.get('tactile_type', {}).get(name)!r}, shape {np.shape(arr)}) in {stats.source}; "
+                        f"no tactile norm stats for {name!r} (sensor {example.get(f'tactile_sensor/{name}')!r}, "
+                        f"type {example.get(f'tactile_type/{name}')!r}, shape {np.shape(arr)}) in {stats.source}; "
                         f"have {sorted(stats.params.get('tactile', {}))}"
                     )
-                tac[name] = _apply_one(
+                out[f"tactile/{name}"] = _apply_one(
                     arr,
                     stats.params["tactile"][skey],
                     stats.norm_dim["tactile"][skey],
@@ -358,10 +363,9 @@ def _apply(sample: dict, stats: NormStats, inverse: bool) -> dict:
                     f"tactile/{name}",
                     stats.source,
                 )
-            out["tactile"] = tac
-        elif key in stats.params:
+        elif key in example and key in stats.params:
             out[key] = _apply_one(
-                sample[key],
+                example[key],
                 stats.params[key],
                 stats.norm_dim[key],
                 stats.data_dim[key],
@@ -404,22 +408,24 @@ def _apply_one(
     return out
 
 
-def normalize(sample: dict, stats: Sequence[NormStats]) -> dict:
-    """Normalise ``state`` / ``actions`` / ``tactile`` of a sample dict with stats applied in order.
+def normalize(example: dict, stats: Sequence[NormStats]) -> dict:
+    """Normalise ``state`` (T, 120), ``actions`` (H, 120) and every ``tactile/<group>`` (T, N, *D) of a flat
+    example (``data.transforms``) with ``stats`` applied in order.
 
-    ``sample['tactile']`` is ``{name: (T, N, *D)}`` with ``tactile_sensor`` / ``tactile_type`` /
-    ``tactile_function_area`` naming each entry; other keys pass through. Pure: returns a new dict.
+    A group's stats are found by its name or by ``tactile_sensor/<group>``, ``tactile_type/<group>`` and its
+    per-area shape (``tactile_stats_key``); other keys pass through. Pure: returns a new dict.
     """
     for s in stats:
-        sample = _apply(sample, s, inverse=False)
-    return sample
+        example = _apply(example, s, inverse=False)
+    return example
 
 
-def unnormalize(sample: dict, stats: Sequence[NormStats]) -> dict:
-    """Inverse of ``normalize`` (stats applied in reverse order); e.g. model actions back to raw units."""
+def unnormalize(example: dict, stats: Sequence[NormStats]) -> dict:
+    """Inverse of ``normalize`` (stats applied in reverse order); e.g. model ``actions`` (H, 120) back to raw
+    units, float64."""
     for s in reversed(list(stats)):
-        sample = _apply(sample, s, inverse=True)
-    return sample
+        example = _apply(example, s, inverse=True)
+    return example
 
 
 def image_affine(params: Any, norm_type: str, channels: int) -> tuple[np.ndarray, float]:

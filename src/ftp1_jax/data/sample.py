@@ -1,19 +1,19 @@
-"""Build one training sample from a zarr episode exactly as FTP-1's ``ZarrDataset.__getitem__`` does.
+"""Read one training sample from a zarr episode exactly as FTP-1's ``ZarrDataset.__getitem__`` does.
 
-``build_raw_sample(reader, episode, step, spec)`` returns the **un-normalised** sample (``RawSample``):
+``read_example(reader, episode, step, spec)`` returns the frame as stored, as a flat example
+(``data.transforms``), **un-normalised**:
 
 - ``state`` (T_s, 120) float64, ``actions`` (H, 120) float64, ``action_mask`` (H, 120) float64,
   ``action_real_horizon`` (rows before end-of-episode padding);
-- ``images`` ``{<cam>_<i>: (h, w, 3) uint8}`` (``i`` = 0 is the oldest history frame; without history it
-  is the current frame), channels last;
-- ``tactile`` ``{<side>_tactile_<group>: (T_t, N, *D)}`` in the stored dtype, image areas resized to
-  (224, 224, 3) uint8 with OpenCV-exact bilinear; ``tactile_function_area`` ``{key: (N,) int32}`` (+24 on the
-  left hand); ``tactile_sensor`` / ``tactile_type`` ``{key: str}``;
-- ``prompt`` (str).
+- ``images/<cam>_<i>`` (h, w, 3) uint8 at the stored size (``i`` = 0 is the oldest history frame; without
+  history it is the current frame), channels last;
+- ``tactile/<side>_tactile_<group>`` (T_t, N, *D) in the stored dtype; ``tactile_area/<group>`` (N,) int32
+  (+24 on the left hand); ``tactile_sensor/<group>`` / ``tactile_type/<group>`` str;
+- ``prompt`` (str, the raw instruction).
 
-It is ``read_example`` (the frame as stored, as a flat example) followed by ``sample_transforms`` (the prompt
-format, camera resize and tactile image resize of ``data.transforms``: the transform objects the data pipeline
-and the policy share).
+FTP-1's sample is that example through ``sample_transforms(spec, domain)`` (the prompt format, the camera
+resize and the tactile image resize to (224, 224, 3) uint8 with OpenCV-exact bilinear, of ``data.transforms``:
+the transform objects the data pipeline and the policy share).
 
 Representations (FTP-1's names): pose reps ``relative`` (released), ``abs``, ``rel`` (legacy), ``delta``;
 joint reps ``abs``/``absolute``, ``relative``, ``mix`` (arm and hand relative except FAAS slot 28, which
@@ -33,8 +33,6 @@ from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
 from ftp1_jax.data.transforms import Group
 from ftp1_jax.data.transforms import PrepareTactile
-from ftp1_jax.data.transforms import apply
-from ftp1_jax.data.transforms import group_names
 from ftp1_jax.data.transforms import make_transforms
 from ftp1_jax.data.zarr_io import CAMERA_KEYS
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
@@ -120,22 +118,6 @@ class SampleSpec:
     @property
     def tactile_frames(self) -> int:
         return 1 + len(self.tactile_history)
-
-
-@dataclasses.dataclass
-class RawSample:
-    """Un-normalised sample; shapes in the module docstring."""
-
-    state: np.ndarray
-    actions: np.ndarray
-    action_mask: np.ndarray
-    action_real_horizon: int
-    images: dict[str, np.ndarray]
-    tactile: dict[str, np.ndarray]
-    tactile_function_area: dict[str, np.ndarray]
-    tactile_sensor: dict[str, str]
-    tactile_type: dict[str, str]
-    prompt: str
 
 
 class _EpisodeView:
@@ -584,37 +566,4 @@ def sample_transforms(spec: SampleSpec, domain_name: str) -> Group:
         image_size=spec.image_size,
         tactile_image_size=spec.tactile_image_size,
         use_domain_condition=spec.use_domain_condition,
-    )
-
-
-def build_raw_sample(
-    reader: ZarrEpisodeReader,
-    episode: int,
-    step: int,
-    spec: SampleSpec,
-    *,
-    domain_name: str = "",
-    dataset: str | None = None,
-    load_images: bool = True,
-) -> RawSample:
-    """The FTP-1 sample at (``episode``, ``step``) of ``reader`` (shapes in the module docstring):
-    ``read_example`` and then ``sample_transforms`` (FTP-1's resizes and prompt format)."""
-    example = read_example(reader, episode, step, spec, dataset=dataset, load_images=load_images)
-    try:
-        example = apply(sample_transforms(spec, domain_name).inputs, example)
-    except DataError as err:
-        loc = where(path=reader.path, episode=episode, step=step, dataset=dataset)
-        raise DataError(f"{err}: {loc}") from err
-    names = group_names(example)
-    return RawSample(
-        state=example["state"],
-        actions=example["actions"],
-        action_mask=example["action_mask"],
-        action_real_horizon=example["action_real_horizon"],
-        images={k.split("/", 1)[1]: v for k, v in example.items() if k.startswith("images/")},
-        tactile={n: example[f"tactile/{n}"] for n in names},
-        tactile_function_area={n: example[f"tactile_area/{n}"] for n in names},
-        tactile_sensor={n: example[f"tactile_sensor/{n}"] for n in names},
-        tactile_type={n: example[f"tactile_type/{n}"] for n in names},
-        prompt=example["prompt"],
     )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+from collections.abc import Callable
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,10 +23,9 @@ from ftp1_jax.data.config import DomainConfig
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.data.errors import where
 from ftp1_jax.data.normalize import NormStats
-from ftp1_jax.data.sample import RawSample
 from ftp1_jax.data.sample import SampleSpec
-from ftp1_jax.data.sample import build_raw_sample
 from ftp1_jax.data.sample import read_example
+from ftp1_jax.data.sample import sample_transforms
 from ftp1_jax.data.transforms import apply
 from ftp1_jax.data.transforms import make_transforms
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
@@ -146,6 +146,7 @@ class DomainSource:
             stats=self.stats,
             tactile_images_on_device=tactile_images_on_device,
         )
+        self.raw_transforms = sample_transforms(spec, domain.name)  # ``transforms`` without ``Normalize``
         self.index = np.concatenate(rows, 0) if rows else np.zeros((0, 4), dtype=np.int64)
 
     def __len__(self) -> int:
@@ -158,37 +159,39 @@ class DomainSource:
         fi, e, s, _ = self.index[i]
         return int(fi), int(e), int(s)
 
-    def raw(self, i: int) -> RawSample:
-        """The un-normalised FTP-1 sample of frame ``i`` (``build_raw_sample``)."""
-        fi, e, s = self.locate(i)
-        return build_raw_sample(
-            self.readers[fi],
-            e,
-            s,
-            self.spec,
-            domain_name=self.domain.name,
-            dataset=self.domain.name,
-            load_images=self.load_images,
-        )
+    def raw(self, i: int) -> dict[str, Any]:
+        """The un-normalised FTP-1 sample of frame ``i``: the flat example of ``read_example`` through
+        ``sample_transforms`` (keys and shapes in ``data.sample``); a ``DataError`` gets where the sample is."""
+        return self._located(self._raw, i)
 
     def __getitem__(self, i: int) -> dict:
         """The model sample of frame ``i``; a ``DataError`` gets the sample's dataset, file, episode, step."""
+        return self._located(self._sample, i)
+
+    def _located(self, build: Callable[[int], dict[str, Any]], i: int) -> dict[str, Any]:
+        """``build(i)``; a ``DataError`` it raises gets sample ``i``'s dataset, file, episode and step."""
+        i = int(i)
         try:
-            return self._sample(int(i))
+            return build(i)
         except DataError as err:
-            fi, e, s = self.locate(int(i))
+            fi, e, s = self.locate(i)
             raise DataError(
-                f"{err}; while building sample {int(i)} at "
+                f"{err}; while building sample {i} at "
                 f"{where(dataset=self.domain.name, path=self.files[fi], episode=e, step=s)}"
             ) from err
 
-    def _sample(self, i: int) -> dict:
+    def _example(self, i: int) -> dict[str, Any]:
         fi, e, s = self.locate(i)
-        example = read_example(
+        return read_example(
             self.readers[fi], e, s, self.spec, dataset=self.domain.name, load_images=self.load_images
         )
+
+    def _raw(self, i: int) -> dict[str, Any]:
+        return apply(self.raw_transforms.inputs, self._example(i))
+
+    def _sample(self, i: int) -> dict:
         out = to_model_sample(
-            apply(self.transforms.inputs, example),
+            apply(self.transforms.inputs, self._example(i)),
             domain=self.domain.name,
             domain_id=self.domain_id,
             norm_domain=self.domain.norm_domain,

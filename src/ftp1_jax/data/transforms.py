@@ -62,11 +62,6 @@ def apply(transforms: Iterable[DataTransformFn], data: dict[str, Any]) -> dict[s
     return data
 
 
-def group_names(data: dict[str, Any]) -> list[str]:
-    """The tactile group names of an example (``tactile/<group>`` keys), sorted."""
-    return sorted(k.split("/", 1)[1] for k in data if k.startswith("tactile/"))
-
-
 # ---------------------------------------------------------------------------------------------------------
 # inputs
 
@@ -141,7 +136,7 @@ class PrepareTactile:
 
     def __call__(self, data: dict[str, Any]) -> dict[str, Any]:
         out = dict(data)
-        for name in group_names(data):
+        for name in norm_lib.group_names(data):
             if str(data.get(f"tactile_type/{name}")) != "image":
                 continue
             shape = self.target_shape(str(data.get(f"tactile_sensor/{name}")))
@@ -195,42 +190,32 @@ class Normalize:
         object.__setattr__(self, "stats", tuple(self.stats))
 
     def __call__(self, data: dict[str, Any]) -> dict[str, Any]:
-        names = group_names(data)
+        names = norm_lib.group_names(data)
         device = [n for n in names if self.images_on_device and str(data[f"tactile_type/{n}"]) == "image"]
-        sample: dict[str, Any] = {k: data[k] for k in ("state", "actions") if k in data}
-        sample["tactile"] = {n: data[f"tactile/{n}"] for n in names if n not in device}
-        for field, prefix in (
-            ("tactile_sensor", "tactile_sensor/"),
-            ("tactile_type", "tactile_type/"),
-            ("tactile_function_area", "tactile_area/"),
-        ):
-            sample[field] = {n: data[f"{prefix}{n}"] for n in names if f"{prefix}{n}" in data}
-        normed = norm_lib.normalize(sample, self.stats)
-        out = dict(data)
-        out.update({k: normed[k] for k in ("state", "actions") if k in normed})
-        out.update({f"tactile/{n}": arr for n, arr in normed["tactile"].items()})
+        kept = {f"tactile/{n}" for n in device}  # normalised on device
+        out = {**data, **norm_lib.normalize({k: v for k, v in data.items() if k not in kept}, self.stats)}
         for n in device:
-            affine, clip = self._image_affine(n, sample, np.asarray(data[f"tactile/{n}"]))
+            affine, clip = self._image_affine(n, data)
             out[f"tactile_affine/{n}"] = affine
             out[f"tactile_clip/{n}"] = np.float32(clip)
         return out
 
-    def _image_affine(self, name: str, sample: dict, values: np.ndarray) -> tuple[np.ndarray, float]:
-        """(affine, clip) of image group ``name`` (cached: the stats are fixed)."""
-        areas = sample["tactile_function_area"].get(name)
-        ident = (name, sample["tactile_sensor"].get(name), values.shape[1:], np.shape(areas))
+    def _image_affine(self, name: str, data: dict[str, Any]) -> tuple[np.ndarray, float]:
+        """(affine (2, C), clip) of image group ``name`` of example ``data`` (cached: the stats are fixed)."""
+        values = np.asarray(data[f"tactile/{name}"])
+        sensor = data.get(f"tactile_sensor/{name}")
+        ident = (name, sensor, values.shape[1:], np.shape(data.get(f"tactile_area/{name}")))
         hit = self.affine_cache.get(ident)
         if hit is None:
-            probe = {**sample, "tactile": {name: values}}
             for s in self.stats:
-                key = norm_lib.tactile_stats_key(name, probe, s)
+                key = norm_lib.tactile_stats_key(name, data, s)
                 if key is not None:
                     hit = norm_lib.image_affine(s.params["tactile"][key], s.norm_type, values.shape[-1])
                     break
             else:
                 raise DataError(
                     f"tactile/{name}: no tactile norm stats for image group {name!r} (sensor "
-                    f"{sample['tactile_sensor'].get(name)!r}) in {[s.source for s in self.stats]}"
+                    f"{sensor!r}) in {[s.source for s in self.stats]}"
                 )
             self.affine_cache[ident] = hit
         return hit[0].copy(), hit[1]
@@ -271,7 +256,7 @@ def make_transforms(
 ) -> Group:
     """The transforms of one domain from the data settings (``DataConfig`` / ``SampleSpec`` fields; the policy
     reads the same fields from the checkpoint's training config). Without ``stats`` there is no normalisation
-    (the un-normalised FTP-1 sample, ``data.sample.build_raw_sample``). ``image_size=None`` leaves cameras
+    (the un-normalised FTP-1 sample, ``data.sample.sample_transforms``). ``image_size=None`` leaves cameras
     as they are; ``tactile_shapes`` are ``PrepareTactile.shapes``."""
     inputs: list[DataTransformFn] = [FormatPrompt(domain, bool(use_domain_condition))]
     if image_size is not None:

@@ -91,7 +91,7 @@ def check_encoders(example: Mapping[str, Any], sensors: Sequence[TactileSensor])
     """Every tactile group of a transformed example (values (T, N, *shape)) must be one of the model's encoders
     ``sensors``; a group prepared to another key is an error naming it (the model would ignore it)."""
     keys = {s.key for s in sensors}
-    for name in data_transforms.group_names(example):
+    for name in norm_lib.group_names(example):
         found = sensor_of(example, name)
         if found.key not in keys:
             raise ValueError(

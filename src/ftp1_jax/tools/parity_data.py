@@ -17,11 +17,15 @@ import pathlib
 import numpy as np
 
 from ftp1_jax.data.errors import DataError
+from ftp1_jax.data.errors import where
 from ftp1_jax.data.mixture import read_ftp1_dataset_config
+from ftp1_jax.data.normalize import group_names
 from ftp1_jax.data.normalize import load_domain_stats
 from ftp1_jax.data.normalize import normalize
 from ftp1_jax.data.sample import SampleSpec
-from ftp1_jax.data.sample import build_raw_sample
+from ftp1_jax.data.sample import read_example
+from ftp1_jax.data.sample import sample_transforms
+from ftp1_jax.data.transforms import apply
 from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 
 _SPEC_FIELDS = (
@@ -112,40 +116,35 @@ def run(fixture: pathlib.Path, out: pathlib.Path, *, strict_sensors: bool = Fals
             )
         zpath = pathlib.Path(dom.path) / req["zarr_file"]
         reader = readers.get(zpath) or readers.setdefault(zpath, ZarrEpisodeReader(zpath))
-        raw = build_raw_sample(
-            reader, int(req["episode"]), int(req["step"]), spec, domain_name=dom.name, dataset=dom.name
-        )
-        stats = load_domain_stats(stats_dir, dom.norm_domain, **norm_kw)
-        normed = normalize(
-            {
-                "state": raw.state,
-                "actions": raw.actions,
-                "tactile": raw.tactile,
-                "tactile_sensor": raw.tactile_sensor,
-                "tactile_type": raw.tactile_type,
-                "tactile_function_area": raw.tactile_function_area,
-            },
-            stats,
-        )
+        episode, step = int(req["episode"]), int(req["step"])
+        example = read_example(reader, episode, step, spec, dataset=dom.name)
+        try:
+            raw = apply(sample_transforms(spec, dom.name).inputs, example)
+        except DataError as err:
+            raise DataError(
+                f"{err}: {where(path=reader.path, episode=episode, step=step, dataset=dom.name)}"
+            ) from err
+        normed = normalize(raw, load_domain_stats(stats_dir, dom.norm_domain, **norm_kw))
         a = arrays
-        a[f"{sid}/state_raw"] = raw.state
-        a[f"{sid}/actions_raw"] = raw.actions
-        a[f"{sid}/action_mask"] = raw.action_mask
+        a[f"{sid}/state_raw"] = raw["state"]
+        a[f"{sid}/actions_raw"] = raw["actions"]
+        a[f"{sid}/action_mask"] = raw["action_mask"]
         a[f"{sid}/state"] = normed["state"]
         a[f"{sid}/actions"] = normed["actions"]
-        a[f"{sid}/state_mask"] = np.ones(raw.state.shape[0], dtype=bool)
-        for k, img in raw.images.items():
-            a[f"{sid}/image/{k}"] = img.astype(np.float32) / 255.0 * 2.0 - 1.0
-            a[f"{sid}/image_mask/{k}"] = np.array(True)
-        for k in raw.tactile:
-            a[f"{sid}/tactile_raw/{k}"] = raw.tactile[k]
-            a[f"{sid}/tactile/{k}"] = normed["tactile"][k]
-            a[f"{sid}/tactile_function_area/{k}"] = raw.tactile_function_area[k]
-            a[f"{sid}/tactile_sensor/{k}"] = np.array(raw.tactile_sensor[k])
-            a[f"{sid}/tactile_type/{k}"] = np.array(raw.tactile_type[k])
-        a[f"{sid}/prompt"] = np.array(raw.prompt)
+        a[f"{sid}/state_mask"] = np.ones(raw["state"].shape[0], dtype=bool)
+        for k in [k for k in raw if k.startswith("images/")]:
+            cam = k.split("/", 1)[1]
+            a[f"{sid}/image/{cam}"] = raw[k].astype(np.float32) / 255.0 * 2.0 - 1.0
+            a[f"{sid}/image_mask/{cam}"] = np.array(True)
+        for k in group_names(raw):
+            a[f"{sid}/tactile_raw/{k}"] = raw[f"tactile/{k}"]
+            a[f"{sid}/tactile/{k}"] = normed[f"tactile/{k}"]
+            a[f"{sid}/tactile_function_area/{k}"] = raw[f"tactile_area/{k}"]
+            a[f"{sid}/tactile_sensor/{k}"] = np.array(raw[f"tactile_sensor/{k}"])
+            a[f"{sid}/tactile_type/{k}"] = np.array(raw[f"tactile_type/{k}"])
+        a[f"{sid}/prompt"] = np.array(raw["prompt"])
         a[f"{sid}/domain_name"] = np.array(dom.name)
-        a[f"{sid}/action_real_horizon"] = np.array(raw.action_real_horizon, dtype=np.int64)
+        a[f"{sid}/action_real_horizon"] = np.array(raw["action_real_horizon"], dtype=np.int64)
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out, **arrays)

@@ -53,18 +53,15 @@ def batch_observation(inputs, name: str, batch: dict, *, raw: bool = False, stat
     }
     areas = {k: np.asarray(inputs[f"{name}/tactile_areas/{k}"]) for k in keys}
     if raw:
-        normed = norm_lib.normalize(
-            {
-                "state": state,
-                "tactile": tactile,
-                "tactile_sensor": {k: batch["tactile"][k]["sensor"] for k in keys},
-                "tactile_type": {k: batch["tactile"][k]["type"] for k in keys},
-                "tactile_function_area": areas,
-            },
-            stats,
-        )
+        example = {"state": state}
+        for k in keys:
+            example[f"tactile/{k}"] = tactile[k]
+            example[f"tactile_area/{k}"] = areas[k]
+            example[f"tactile_sensor/{k}"] = batch["tactile"][k]["sensor"]
+            example[f"tactile_type/{k}"] = batch["tactile"][k]["type"]
+        normed = norm_lib.normalize(example, stats)
         state = np.asarray(normed["state"], np.float32)
-        tactile = {k: np.asarray(normed["tactile"][k], np.float32) for k in keys}
+        tactile = {k: np.asarray(normed[f"tactile/{k}"], np.float32) for k in keys}
     b = state.shape[0]
     groups = {}
     for k in keys:
