@@ -27,6 +27,23 @@ def test_layout_constants():
         u.tactile_slot("right", 24)
 
 
+def test_expand_dims_of_robot_layouts_and_lerobot_mappings():
+    """One reading of ``[int | "a:b"]`` dim lists, shared by robot layouts (policies) and LeRobot mappings (data)."""
+    from ftp1_jax.data import lerobot
+    from ftp1_jax.policies import robots
+
+    assert u.expand_dims([9, "10:16", 44], "f") == (9, 10, 11, 12, 13, 14, 15, 44)
+    assert u.expand_dims(["0:0", "3:5"], "f") == (3, 4) and u.expand_dims([], "f") == ()
+    with pytest.raises(
+        ValueError, match=r"layout\.toml: state_dims: expected an int or an 'a:b' range, found '1-3'"
+    ):
+        u.expand_dims([0, "1-3"], "layout.toml: state_dims")
+    layout = {"state_dims": ["0:3", 44], "action_dims": [44]}
+    assert lerobot.robot_dims(layout, "m") == ((0, 1, 2, 44), (44,))
+    robot = robots.get_robot_layout({"name": "r", **layout})
+    assert (robot.state_dims, robot.action_dims) == ((0, 1, 2, 44), (44,))
+
+
 def test_rotvec_matrix_matches_scipy_within_float64_rounding():
     rv = np.random.default_rng(0).normal(size=(200, 3))
     rv[:5] *= 1e-6  # small-angle branch

@@ -48,26 +48,12 @@ from ftp1_jax.embodiment.unified import GRIPPER_HAND_SLOT
 from ftp1_jax.embodiment.unified import HAND_SLOTS
 from ftp1_jax.embodiment.unified import SIDE_OFFSETS
 from ftp1_jax.embodiment.unified import SUPPLEMENTARY_DIM
+from ftp1_jax.embodiment.unified import expand_dims
 from ftp1_jax.shared.configs import config_dir
 from ftp1_jax.shared.presets import load_preset
 
 SUPP_START = 105
 MAPPING_FIELDS = ("cameras", "state", "actions", "prompt", "tactile", "description")
-
-
-def expand_dims(values: Any, where: str) -> tuple[int, ...]:
-    """``[9, "10:16", 44]`` -> ``(9, 10, ..., 15, 44)`` (``"a:b"`` is the half-open range), as robot layouts say."""
-    out: list[int] = []
-    for v in values:
-        if isinstance(v, str):
-            try:
-                a, b = (int(x) for x in v.split(":"))
-            except ValueError as err:
-                raise ValueError(f"{where}: expected an int or an 'a:b' range, found {v!r}") from err
-            out.extend(range(a, b))
-        else:
-            out.append(int(v))
-    return tuple(out)
 
 
 def robot_dims(robot: str | Mapping[str, Any], where: str) -> tuple[tuple[int, ...], tuple[int, ...]]:

@@ -51,6 +51,7 @@ __all__ = [
     "WRIST_POSITION",
     "WRIST_ROT6D",
     "arm_slice",
+    "expand_dims",
     "hand_dim",
     "matrix_to_pose9",
     "matrix_to_rot6d",
@@ -149,3 +150,19 @@ def tactile_slots(side: str, areas: Sequence[int] | np.ndarray) -> np.ndarray:
     if side not in SIDE_OFFSETS:
         raise ValueError(f"tactile_slot: side must be 'right' or 'left', found {side!r}")
     return a + (LEFT_OFFSET if side == "left" else 0)
+
+
+def expand_dims(values: Sequence[int | str], where: str) -> tuple[int, ...]:
+    """Dims of the 120-D vector as robot layouts and LeRobot mappings write them: ``[9, "10:16", 44]`` ->
+    ``(9, 10, 11, 12, 13, 14, 15, 44)`` (``"a:b"`` is the half-open range); ``where`` names the field in errors."""
+    out: list[int] = []
+    for v in values:
+        if isinstance(v, str):
+            try:
+                a, b = (int(x) for x in v.split(":"))
+            except ValueError as err:
+                raise ValueError(f"{where}: expected an int or an 'a:b' range, found {v!r}") from err
+            out.extend(range(a, b))
+        else:
+            out.append(int(v))
+    return tuple(out)

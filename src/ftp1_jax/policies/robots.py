@@ -124,7 +124,7 @@ class RobotLayout:
             raise ValueError(f"{where}: unknown field(s) {unknown}; known fields: {sorted(known)}")
         for key in ("state_dims", "action_dims", "relative_dims"):
             if d.get(key) is not None:
-                d[key] = expand_dims(d[key], f"{where}: {key}")
+                d[key] = unified.expand_dims(d[key], f"{where}: {key}")
         if "state_constants" in d:
             d["state_constants"] = tuple((int(k), float(v)) for k, v in dict(d["state_constants"]).items())
         if d.get("cameras") is not None:
@@ -163,21 +163,6 @@ def tactile_group_from_dict(d: Mapping[str, Any], *, where: str = "robot layout"
         d.setdefault("shape", reg.shape)
     sensor = TactileSensor(name, str(d["type"]), tuple(d["shape"]))
     return TactileGroupSpec(str(d["name"]), sensor, tuple(d["areas"]), required=bool(d.get("required", True)))
-
-
-def expand_dims(values: Any, where: str) -> tuple[int, ...]:
-    """``[9, "10:16", 44]`` -> ``(9, 10, 11, 12, 13, 14, 15, 44)`` (``"a:b"`` is the half-open range)."""
-    out: list[int] = []
-    for v in values:
-        if isinstance(v, str):
-            try:
-                a, b = (int(x) for x in v.split(":"))
-            except ValueError as err:
-                raise ValueError(f"{where}: expected an int or an 'a:b' range, found {v!r}") from err
-            out.extend(range(a, b))
-        else:
-            out.append(int(v))
-    return tuple(out)
 
 
 IDENTITY = RobotLayout("identity")
