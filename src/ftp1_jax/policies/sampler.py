@@ -3,9 +3,9 @@
 One ``jax.jit`` of ``batch_observation`` (``models/observation.py``, the training step's own model inputs) followed by
 ``VLA.sample_actions`` (prefix + tactile KV cache filled once, the action expert per Euler step). The model state is
 an argument, not closed over, so the executable embeds no weights; each new input signature (tree structure,
-shapes, dtypes) is lowered and compiled ahead of time once and cached. A call with a previous chunk (real-time
-chunking, ``models/rtc.py``) uses a second compiled function, keyed also by its static ``RTCSettings``; a call
-without one is the plain sampler, unchanged.
+shapes, dtypes) is lowered and compiled ahead of time once and cached. One function serves both paths: a call
+with a previous chunk (real-time chunking, ``models/rtc.py``) is keyed also by its static ``RTCSettings``; a call
+without one (``prev`` None) traces and compiles the plain sampler, unchanged.
 """
 
 from __future__ import annotations
@@ -47,35 +47,23 @@ class Sampler:
         self.trace_count = 0  # how often the sample function was traced (one per new input signature)
         shape = (1, self.cfg.action_horizon, self.cfg.action_dim)
         self._noise_fn = jax.jit(lambda key: jax.random.normal(key, shape, jnp.float32))
-        self._sample_fn = jax.jit(self._sample)
-        self._sample_rtc_fn = jax.jit(self._sample_rtc, static_argnums=(4,))
+        self._sample_fn = jax.jit(self._sample, static_argnums=(4,))
 
     def draw_noise(self) -> np.ndarray:
         """(1, H, A) float32 initial noise from the sampler's key, split once per call."""
         self._rng, key = jax.random.split(self._rng)
         return np.asarray(self._noise_fn(key))
 
-    def _sample(self, state: nnx.State, batch: dict[str, jax.Array], noise: jax.Array) -> jax.Array:
-        self.trace_count += 1
-        model = nnx.merge(self.graphdef, state)
-        obs = observation.batch_observation(batch, self.cfg)
-        return model.sample_actions(
-            jax.random.key(0),
-            obs,
-            num_steps=self.num_steps,
-            noise=noise,
-            unroll=self.unroll,
-            precompute=self.precompute,
-        )
-
-    def _sample_rtc(
+    def _sample(
         self,
         state: nnx.State,
         batch: dict[str, jax.Array],
         noise: jax.Array,
-        prev: rtc_lib.PrevChunk,
-        rtc: rtc_lib.RTCSettings,
+        prev: rtc_lib.PrevChunk | None,
+        rtc: rtc_lib.RTCSettings | None,
     ) -> jax.Array:
+        """noise (B, H, A) -> (B, H, A) actions; ``prev`` None (``rtc`` then None too) traces the plain sampler,
+        with no VJP (``VLA.denoise`` branches on ``prev`` in Python)."""
         self.trace_count += 1
         model = nnx.merge(self.graphdef, state)
         obs = observation.batch_observation(batch, self.cfg)
@@ -99,17 +87,12 @@ class Sampler:
     ) -> tuple[np.ndarray, float]:
         """(B, H, A) normalised actions and the compile time in ms. ``prev`` (numpy leaves, B rows) and ``rtc``:
         sample the chunk that continues a previous one (``models/rtc.py``); None: the plain sampler."""
-        if prev is None:
-            sig, args = signature((batch, noise)), (self.state, batch, noise)
-            lower = lambda: self._sample_fn.lower(*args)  # noqa: E731
-        else:
-            rtc = rtc or rtc_lib.RTCSettings()
-            sig, args = (signature((batch, noise, prev)), rtc), (self.state, batch, noise, prev)
-            lower = lambda: self._sample_rtc_fn.lower(*args, rtc)  # noqa: E731
+        rtc = None if prev is None else rtc or rtc_lib.RTCSettings()
+        sig, args = (signature((batch, noise, prev)), rtc), (self.state, batch, noise, prev)
         fn, compile_ms = self._compiled.get(sig), 0.0
         if fn is None:
             t0 = time.perf_counter()
-            fn = self._compiled[sig] = lower().compile()
+            fn = self._compiled[sig] = self._sample_fn.lower(*args, rtc).compile()
             compile_ms = (time.perf_counter() - t0) * 1e3
             logger.info("compiled the sample function for a new input signature in %.0f ms", compile_ms)
         return np.asarray(fn(*args)), compile_ms
