@@ -14,19 +14,17 @@ import json
 import pathlib
 import sys
 
+from ftp1_jax.tools import plotting
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("metrics", type=pathlib.Path, help="a run's metrics.jsonl")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("learning_curve.png"))
     a = p.parse_args(argv)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print('error: matplotlib is needed (pip install -e ".[plot]")', file=sys.stderr)
+    plt = plotting.pyplot()
+    if plt is None:
+        print(f"error: {plotting.MISSING}", file=sys.stderr)
         return 2
     if not a.metrics.is_file():
         print(f"error: {a.metrics} does not exist", file=sys.stderr)
@@ -42,10 +40,9 @@ def main(argv: list[str] | None = None) -> int:
         pts = [(r["step"], r["eval"][task]) for r in evals if task in r["eval"]]
         steps = [s for s, _ in pts]
         rate = [e["success_rate"] for _, e in pts]
-        lo = [e["success_rate"] - e["ci95"][0] for _, e in pts]
-        hi = [e["ci95"][1] - e["success_rate"] for _, e in pts]
         n = pts[-1][1]["episodes"]
-        ax.errorbar(steps, rate, yerr=[lo, hi], marker="o", capsize=3, label=f"{task} ({n} episodes)")
+        yerr = plotting.ci_error_bars([e for _, e in pts])
+        ax.errorbar(steps, rate, yerr=yerr, marker="o", capsize=3, label=f"{task} ({n} episodes)")
     ax.set_xlabel("training step")
     ax.set_ylabel("success rate (95 % CI)")
     ax.set_ylim(0, 1)
@@ -55,10 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         ax2.plot(*zip(*losses), color="grey", alpha=0.5, label="loss")
         ax2.set_ylabel("training loss", color="grey")
         ax2.set_yscale("log")
-    fig.tight_layout()
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(a.out, dpi=120)
-    print(f"saved {a.out}")
+    print(f"saved {plotting.save_figure(fig, a.out)}")
     return 0
 
 

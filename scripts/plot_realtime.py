@@ -15,6 +15,8 @@ import json
 import pathlib
 import sys
 
+from ftp1_jax.tools import plotting
+
 ORDER = ("sync", "naive", "rtc", "rtc_ones", "rtc_train")
 
 
@@ -29,13 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace-delay", type=int, default=4)
     p.add_argument("--trace-out", type=pathlib.Path, default=pathlib.Path("realtime_trace.png"))
     a = p.parse_args(argv)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print('error: matplotlib is needed (pip install -e ".[plot]")', file=sys.stderr)
+    plt = plotting.pyplot()
+    if plt is None:
+        print(f"error: {plotting.MISSING}", file=sys.stderr)
         return 2
     rows = []
     for path in [a.results, *a.also]:
@@ -54,18 +52,14 @@ def main(argv: list[str] | None = None) -> int:
         rs = sorted(by_label[label], key=lambda r: r["delay"])
         d = [r["delay"] for r in rs]
         sr = [r["success_rate"] for r in rs]
-        err = [[r["success_rate"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["success_rate"] for r in rs]]
-        ax1.errorbar(d, sr, yerr=err, marker="o", capsize=3, label=label)
+        ax1.errorbar(d, sr, yerr=plotting.ci_error_bars(rs), marker="o", capsize=3, label=label)
         ax2.plot(d, [r["smoothness"]["boundary_wrist_jump_mm"] for r in rs], marker="o", label=label)
     ax1.set(xlabel="inference delay d (control steps, 40 ms)", ylabel="success rate (95 % CI)")
     ax2.set(xlabel="inference delay d (control steps, 40 ms)", ylabel="wrist jump at chunk boundaries (mm)")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(a.out, dpi=120)
-    print(f"wrote {a.out}")
+    print(f"wrote {plotting.save_figure(fig, a.out)}")
     if a.traces is not None:
         traces = json.loads(a.traces.read_text())
         fig, axes = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
@@ -84,9 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         for ax in axes:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(a.trace_out, dpi=120)
-        print(f"wrote {a.trace_out}")
+        print(f"wrote {plotting.save_figure(fig, a.trace_out)}")
     return 0
 
 

@@ -17,6 +17,8 @@ import math
 import pathlib
 import sys
 
+from ftp1_jax.tools import plotting
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
@@ -126,12 +128,8 @@ def baseline_rows(res: dict[str, dict], name: str) -> dict[str, dict]:
 
 def plot(path: pathlib.Path, groups: dict[str, dict], tasks: list[str], title: str) -> str | None:
     """A grouped bar chart with the intervals; None without matplotlib."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = plotting.pyplot()
+    if plt is None:
         return None
     cols = [*tasks, "mean"]
     fig, ax = plt.subplots(figsize=(1.4 * len(cols) + 2, 3.2))
@@ -142,16 +140,13 @@ def plot(path: pathlib.Path, groups: dict[str, dict], tasks: list[str], title: s
         ]
         xs = [ci + gi * w for ci in range(len(cols))]
         rates = [e["rate"] for e in es]
-        err = [[e["rate"] - e["ci95"][0] for e in es], [e["ci95"][1] - e["rate"] for e in es]]
-        ax.bar(xs, rates, w, yerr=err, capsize=2, label=arm)
+        ax.bar(xs, rates, w, yerr=plotting.ci_error_bars(es, rate="rate"), capsize=2, label=arm)
     ax.set_xticks([ci + w * (len(groups) - 1) / 2 for ci in range(len(cols))], cols, rotation=20, fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success (95 % CI)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    plotting.save_figure(fig, path)
     plt.close(fig)
     return str(path)
 
