@@ -113,12 +113,14 @@ def test_replaying_recorded_setpoints_reproduces_the_expert(sim, demos, replan_e
 
 
 def _toy_cfg():
-    """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five)."""
+    """A tiny FTP-1 with an encoder for every sim sensor (the observations carry all five). The gel pads are
+    rendered at 16 px and resized to 32 px for the model (4 T3 tokens a pad: the resize is exercised without
+    the 196 tokens a pad of FTP-1's 224 px, which made this file the suite's slowest)."""
     sensors = tuple(
         TactileSensor(n, tactile.sensor_type(n), tuple(s))
         for n, s in (
-            ("SimGelSight", (224, 224, 3)),
-            ("SimOptical2", (224, 224, 3)),
+            ("SimGelSight", (32, 32, 3)),
+            ("SimOptical2", (32, 32, 3)),
             ("SimTaxel4x4x3", (4, 4, 3)),
             ("SimTaxel12x32", (12, 32)),
             ("SimWristFT", (6,)),
@@ -147,12 +149,14 @@ def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
 
 def test_oracle_through_the_policy_transforms_succeeds(sim, demos, tmp_path):
     domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
-    data_cfg = DataConfig(domains=(domain,), action_horizon=H, image_size=(32, 32))
+    data_cfg = DataConfig(
+        domains=(domain,), action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32)
+    )
     data_cfg = dataclasses.replace(data_cfg, norm_stats_dir=str(tmp_path))
     compute_norm_stats(data_cfg, tmp_path)
     stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
     policy = _toy_policy(data_cfg, stats)
-    spec = SampleSpec(action_horizon=H, image_size=(32, 32))
+    spec = SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32))
     source = DomainSource(domain, spec, stats, load_images=False)
     orc = oracle.OraclePolicy(policy, source, replan_every=8)
     res = api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=B, seed=0, batch_size=B, sim=sim, image_size=32,
@@ -163,11 +167,20 @@ def test_oracle_through_the_policy_transforms_succeeds(sim, demos, tmp_path):
 def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path):
     domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
     data_cfg = DataConfig(
-        domains=(domain,), action_horizon=H, image_size=(32, 32), norm_stats_dir=str(tmp_path)
+        domains=(domain,),
+        action_horizon=H,
+        image_size=(32, 32),
+        tactile_image_size=(32, 32),
+        norm_stats_dir=str(tmp_path),
     )
     compute_norm_stats(data_cfg, tmp_path)
     stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
-    source = DomainSource(domain, SampleSpec(action_horizon=H, image_size=(32, 32)), stats, load_images=False)
+    source = DomainSource(
+        domain,
+        SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32)),
+        stats,
+        load_images=False,
+    )
     orc = oracle.OraclePolicy(_toy_policy(data_cfg, stats), source, replan_every=8)
     with pytest.raises(ValueError, match="no recorded episode starts at this state"):
         api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=1, seed=500, batch_size=B, sim=sim, image_size=32,
@@ -199,7 +212,7 @@ def trained_run(demos, tmp_path_factory):
     domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
     data_cfg = dataclasses.replace(
         cfg.data, domains=(domain,), norm_stats_dir=str(tmp_path / "stats"), image_size=(32, 32),
-        tactile_image_size=(224, 224),
+        tactile_image_size=(32, 32),
     )  # fmt: skip
     compute_norm_stats(data_cfg, tmp_path / "stats")
     cfg = dataclasses.replace(cfg, data=data_cfg, model=_toy_cfg())
