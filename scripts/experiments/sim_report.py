@@ -24,6 +24,7 @@ EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
 CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
+CPU_EXP2_ARMS = ("cpu_exp2_ftp1_n20", "cpu_exp2_ntp1_n20", "cpu_exp2_ftp_pi05_n20")
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -126,6 +127,15 @@ def baseline_rows(res: dict[str, dict], name: str) -> dict[str, dict]:
     return out
 
 
+def lift_can_rows(baselines: dict[str, dict]) -> dict[str, dict]:
+    """The lift_can cells of pooled baseline rows, as one-task rows (for the CPU-scale lift_can tables)."""
+    return {
+        name: {"tasks": {"lift_can": p["tasks"]["lift_can"]}, "mean": {**p["tasks"]["lift_can"], "seeds": 1}}
+        for name, p in baselines.items()
+        if "lift_can" in p["tasks"]
+    }
+
+
 def plot(path: pathlib.Path, groups: dict[str, dict], tasks: list[str], title: str) -> str | None:
     """A grouped bar chart with the intervals; None without matplotlib."""
     plt = plotting.pyplot()
@@ -173,22 +183,24 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
                 summary["plots"].append(p)
     cpu = {a: pool(arm_records(res, a)) for a in CPU_ARMS if arm_records(res, a)}
     if cpu:
-        base_lift = {
-            name: {
-                "tasks": {"lift_can": p["tasks"]["lift_can"]},
-                "mean": {**p["tasks"]["lift_can"], "seeds": 1},
-            }
-            for name, p in base6.items()
-            if "lift_can" in p["tasks"]
-        }
         lines += table(
-            {**cpu, **base_lift},
+            {**cpu, **lift_can_rows(base6)},
             ["lift_can"],
             "Experiment 1 at CPU scale: lift_can (toy recipe, 4,000 steps)",
         )
         if len(cpu) > 1:
             lines += ["Differences outside the intervals:", *differences(cpu, ["lift_can"]), ""]
         summary["cpu_lift"] = cpu
+    cpu2 = {a: pool(arm_records(res, a)) for a in CPU_EXP2_ARMS if arm_records(res, a)}
+    if cpu2:
+        lines += table(
+            {**cpu2, **lift_can_rows(baseline_rows(res, "unseen"))},
+            ["lift_can"],
+            "Experiment 2 at CPU scale: lift_can with SimOptical2 pads (unseen in pretraining), 20 demonstrations",
+        )
+        if len(cpu2) > 1:
+            lines += ["Differences outside the intervals:", *differences(cpu2, ["lift_can"]), ""]
+        summary["cpu_exp2"] = cpu2
     exp2 = {}
     unseen = ["lift_can", "pull_out_key", "insert_hole"]
     for n in EXP2_DEMOS:

@@ -172,3 +172,25 @@ def test_report_pools_seeds_and_needs_no_matplotlib(tmp_path):
     assert lo == pytest.approx(0.3094, abs=1e-3) and hi == pytest.approx(0.4980, abs=1e-3)
     assert summary["plots"] == []
     assert "- lift_can: exp1_ftp1 > exp1_pi05 outside the intervals" in lines
+
+
+def test_report_cpu_experiment_2_table_takes_the_unseen_baselines(tmp_path):
+    spec = importlib.util.spec_from_file_location("sim_report", REPORT)
+    rep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rep)
+
+    def write(rid, run, k, n, **extra):
+        cells = {"lift_can": {"successes": k, "episodes": n, "success_rate": k / n}, **extra.pop("tasks", {})}
+        (tmp_path / f"{rid}.json").write_text(json.dumps({"id": rid, "run": run, "tasks": cells, **extra}))
+
+    write("cpu_exp2_ftp1_n20__seed0", "cpu_exp2_ftp1_n20", 45, 100)
+    write("cpu_exp2_ftp_pi05_n20__seed0", "cpu_exp2_ftp_pi05_n20", 5, 100)
+    other = {"insert_hole": {"successes": 7, "episodes": 10, "success_rate": 0.7}}
+    write("baseline_unseen_expert", "baseline_unseen_expert", 99, 100, tasks=other, policy="expert")
+    lines, summary = rep.report(tmp_path, plots=None)
+    assert set(summary["cpu_exp2"]) == {"cpu_exp2_ftp1_n20", "cpu_exp2_ftp_pi05_n20"}
+    assert summary["cpu_exp2"]["cpu_exp2_ftp1_n20"]["mean"]["k"] == 45
+    title = next(i for i, line in enumerate(lines) if "Experiment 2 at CPU scale" in line)
+    rows = [line for line in lines[title:] if line.startswith("| expert ")]
+    assert rows and "0.99 (" in rows[0] and "0.70" not in rows[0]  # the lift_can cell alone
+    assert "- lift_can: cpu_exp2_ftp1_n20 > cpu_exp2_ftp_pi05_n20 outside the intervals" in lines
