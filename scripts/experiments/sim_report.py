@@ -24,7 +24,12 @@ EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
 CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
-CPU_EXP2_ARMS = ("cpu_exp2_ftp1_n20", "cpu_exp2_ntp1_n20", "cpu_exp2_ftp_pi05_n20")
+CPU_EXP2_ARMS = (
+    "cpu_exp2_ftp1_n20",
+    "cpu_exp2_ftp1_backbone_n20",
+    "cpu_exp2_ntp1_n20",
+    "cpu_exp2_ftp_pi05_n20",
+)
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
