@@ -21,6 +21,8 @@ if compgen -G ".whl/*.whl" >/dev/null; then
   fi
   export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
 fi
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"  # the checkout, not installed on the bare machine
+mkdir -p runs/sim_research
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 echo "install: $(( $(date +%s) - t0 )) s"
 (command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 5 \
