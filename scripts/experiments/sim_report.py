@@ -20,10 +20,29 @@ import sys
 from ftp1_jax.tools import plotting
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
+SIX_TASKS = ("insert_hole", "insert_tube", "pull_out_key", "lift_can", "put_bottle", "wipe_board")
 EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
 CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
+# The one-call GPU runs (configs/experiments/sim_research.toml, gpu0/gpu1/gpu2): title, tasks, arms.
+GPU_TABLES = (
+    (
+        "GPU, six tasks, 9 runs in one call (batch 64, 2,500 steps planned)",
+        SIX_TASKS,
+        ("gpu0_pi05", "gpu0_tactile_vla", "gpu0_ftp_pi05"),
+    ),
+    (
+        "GPU, six tasks, 3 runs in one call (batch 128, 4,000 steps planned)",
+        SIX_TASKS,
+        ("gpu1_pi05", "gpu1_tactile_vla", "gpu1_ftp_pi05"),
+    ),
+    (
+        "GPU, lift_can + wipe_board, 6 runs in one call (batch 64, 2,000 steps)",
+        ("lift_can", "wipe_board"),
+        ("gpu2_pi05", "gpu2_ftp_pi05"),
+    ),
+)
 CPU_EXP2_ARMS = (
     "cpu_exp2_ftp1_n20",
     "cpu_exp2_ftp1_backbone_n20",
@@ -75,6 +94,8 @@ def pool(records: list[dict]) -> dict:
         "rate": sum(e["rate"] for e in tasks.values()) / max(len(tasks), 1),
         "ci95": wilson(k, n),
         "seeds": len(records),
+        "steps": sorted({r["steps"] for r in records if "steps" in r}),
+        "planned_steps": max((r.get("planned_steps", 0) for r in records), default=0),
     }
     return {"tasks": tasks, "mean": mean}
 
@@ -90,17 +111,28 @@ def cell(e: dict | None) -> str:
     return f"{e['rate']:.2f} ({lo:.2f}-{hi:.2f})"
 
 
+def steps_cell(mean: dict) -> str:
+    """The training steps of a pooled row's seeds: "4000", "1500-1750 of 2500" (stopped early), "–" (a baseline)."""
+    steps, planned = mean.get("steps", []), mean.get("planned_steps", 0)
+    if not steps:
+        return "–"
+    done = f"{steps[0]}" if steps[0] == steps[-1] else f"{steps[0]}-{steps[-1]}"
+    return done if steps[0] >= planned else f"{done} of {planned}"
+
+
 def table(rows: dict[str, dict], tasks: list[str], title: str) -> list[str]:
     out = [
         f"**{title}**",
         "",
-        "| arm | seeds | " + " | ".join(tasks) + " | mean |",
-        "|---" * (len(tasks) + 3) + "|",
+        "| arm | seeds | steps | " + " | ".join(tasks) + " | mean |",
+        "|---" * (len(tasks) + 4) + "|",
     ]
     for arm, p in rows.items():
         cells = [cell(p["tasks"].get(t)) for t in tasks]
         out.append(
-            f"| {arm} | {p['mean'].get('seeds', 0)} | " + " | ".join(cells) + f" | {cell(p['mean'])} |"
+            f"| {arm} | {p['mean'].get('seeds', 0)} | {steps_cell(p['mean'])} | "
+            + " | ".join(cells)
+            + f" | {cell(p['mean'])} |"
         )
     return [*out, ""]
 
@@ -132,13 +164,19 @@ def baseline_rows(res: dict[str, dict], name: str) -> dict[str, dict]:
     return out
 
 
-def lift_can_rows(baselines: dict[str, dict]) -> dict[str, dict]:
-    """The lift_can cells of pooled baseline rows, as one-task rows (for the CPU-scale lift_can tables)."""
-    return {
-        name: {"tasks": {"lift_can": p["tasks"]["lift_can"]}, "mean": {**p["tasks"]["lift_can"], "seeds": 1}}
-        for name, p in baselines.items()
-        if "lift_can" in p["tasks"]
-    }
+def task_rows(baselines: dict[str, dict], tasks: tuple[str, ...] | list[str]) -> dict[str, dict]:
+    """Pooled baseline rows cut to ``tasks`` (for the tables of fewer tasks): cells and a mean over those tasks."""
+    out = {}
+    for name, p in baselines.items():
+        cells = {t: p["tasks"][t] for t in tasks if t in p["tasks"]}
+        if cells:
+            k, n = sum(e["k"] for e in cells.values()), sum(e["n"] for e in cells.values())
+            rate = sum(e["rate"] for e in cells.values()) / len(cells)
+            out[name] = {
+                "tasks": cells,
+                "mean": {"k": k, "n": n, "rate": rate, "ci95": wilson(k, n), "seeds": 1},
+            }
+    return out
 
 
 def plot(path: pathlib.Path, groups: dict[str, dict], tasks: list[str], title: str) -> str | None:
@@ -171,7 +209,7 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
     res = load(results)
     lines: list[str] = []
     summary: dict = {"plots": []}
-    six = ["insert_hole", "insert_tube", "pull_out_key", "lift_can", "put_bottle", "wipe_board"]
+    six = list(SIX_TASKS)
     exp1 = {a: pool(arm_records(res, a)) for a in EXP1_ARMS if arm_records(res, a)}
     base6 = baseline_rows(res, "six")
     if exp1 or base6:
@@ -186,10 +224,18 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
             p = plot(plots / "exp1.png", exp1, six, "Experiment 1: which architecture uses touch")
             if p:
                 summary["plots"].append(p)
+    summary["gpu"] = {}
+    for title, tasks, arms in GPU_TABLES:
+        rows = {a: pool(arm_records(res, a)) for a in arms if arm_records(res, a)}
+        if rows:
+            lines += table({**rows, **task_rows(base6, tasks)}, list(tasks), title)
+            if len(rows) > 1:
+                lines += ["Differences outside the intervals:", *differences(rows, list(tasks)), ""]
+            summary["gpu"].update(rows)
     cpu = {a: pool(arm_records(res, a)) for a in CPU_ARMS if arm_records(res, a)}
     if cpu:
         lines += table(
-            {**cpu, **lift_can_rows(base6)},
+            {**cpu, **task_rows(base6, ["lift_can"])},
             ["lift_can"],
             "Experiment 1 at CPU scale: lift_can (toy recipe, 4,000 steps)",
         )
@@ -199,7 +245,7 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
     cpu2 = {a: pool(arm_records(res, a)) for a in CPU_EXP2_ARMS if arm_records(res, a)}
     if cpu2:
         lines += table(
-            {**cpu2, **lift_can_rows(baseline_rows(res, "unseen"))},
+            {**cpu2, **task_rows(baseline_rows(res, "unseen"), ["lift_can"])},
             ["lift_can"],
             "Experiment 2 at CPU scale: lift_can with SimOptical2 pads (unseen in pretraining), 20 demonstrations",
         )
