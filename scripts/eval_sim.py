@@ -19,7 +19,24 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
+
+
+def read_calibration(arg: str) -> dict:
+    """``--calibration``: a JSON object given inline, or the path of a file holding one."""
+    path = pathlib.Path(arg)
+    text, where = (path.read_text(), str(path)) if path.is_file() else (arg, "the --calibration argument")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"--calibration: {where} is not JSON ({e}); expected an object such as "
+            '\'{"SimGelSight": {"gain": 1.0, "offset": 0.0, "noise_std": 2.0}}\' or the path of a file holding one'
+        ) from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--calibration: {where} holds a {type(value).__name__}; expected a JSON object")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="save the first episode here: a frame strip (.png) or a video of every control step (.mp4)",
     )
-    p.add_argument("--calibration", default=None, help="JSON per-sensor gain/offset/noise_std overrides")
+    p.add_argument(
+        "--calibration",
+        default=None,
+        help="per-sensor gain/offset/noise_std overrides: a JSON object, or the path of a JSON file holding one",
+    )
     p.add_argument("--cache-dir", default=os.environ.get("FTP1_JAX_CACHE_DIR", ".jax_cache"))
     a = p.parse_args(argv)
 
@@ -71,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         for t in task_names:
             tasks.get_task(t)
         sensors = api.parse_sensors(a.sensor)
-        calibration = json.loads(a.calibration) if a.calibration else None
+        calibration = read_calibration(a.calibration) if a.calibration else None
         tactile.calibration_from_dict(calibration)
         policies = {
             t: api.make_policy(a.policy, t, sensors, checkpoint=a.checkpoint, seed=a.seed) for t in task_names

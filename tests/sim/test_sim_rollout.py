@@ -162,6 +162,28 @@ def test_cli_list_and_bad_input(capsys):
     assert "unknown sim sensor(s) ['Nope']" in capsys.readouterr().err
     assert mod.main(["--task", "lift_can", "--checkpoint", "/nonexistent/ckpt"]) == 2
     assert "load_checkpoint_policy" in capsys.readouterr().err
+    assert mod.main(["--task", "lift_can", "--calibration", "/no/such/calib.json"]) == 2
+    assert "--calibration: the --calibration argument is not JSON" in capsys.readouterr().err
+    assert mod.main(["--task", "lift_can", "--calibration", "[1, 2]"]) == 2
+    assert "holds a list; expected a JSON object" in capsys.readouterr().err
+
+
+def test_cli_calibration_reads_a_file_or_inline_json(tmp_path):
+    from importlib import util as iu
+
+    spec = iu.spec_from_file_location(
+        "eval_sim", os.path.join(os.path.dirname(__file__), "../../scripts/eval_sim.py")
+    )
+    mod = iu.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    blank = {"SimGelSight": {"gain": 0.0, "offset": 115.0}}
+    path = tmp_path / "blank.json"
+    path.write_text(json.dumps(blank))
+    assert mod.read_calibration(str(path)) == blank
+    assert mod.read_calibration(json.dumps(blank)) == blank
+    path.write_text("{gain: 0}")
+    with pytest.raises(ValueError, match=f"--calibration: {path} is not JSON"):
+        mod.read_calibration(str(path))
 
 
 def test_incompatible_policy_is_rejected():
