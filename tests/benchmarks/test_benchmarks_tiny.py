@@ -1,4 +1,9 @@
-"""Every GPU benchmark runs on CPU with --tiny and prints what it promises (values checked, not timed)."""
+"""Every GPU benchmark runs on CPU with --tiny and prints what it promises (values checked, not timed).
+
+bench_sample_gpu.py runs as a user runs it, a script in its own process. The others run one after another in one
+more process (tests/benchmarks/run_benchmarks.py runs each as ``__main__``, as the interpreter would): each
+process's start and imports cost seconds of CPU, and the compiled programs are each script's own either way.
+"""
 
 from __future__ import annotations
 
@@ -13,25 +18,87 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
-def run_benchmark(xla_flags: str, script: str, *args: str) -> tuple[dict, str]:
-    """Run benchmarks/<script> on one CPU device with ``xla_flags`` (the test session's, less its 8 simulated
-    devices; the compilation cache comes with the environment); returns (its last line as JSON, its whole stdout)."""
+def _env(xla_flags: str) -> dict[str, str]:
+    """The environment of a benchmark process: one CPU device with ``xla_flags`` (the test session's, less its 8
+    simulated devices); the compilation cache comes with the environment."""
     env = dict(os.environ)
     env.update(
         JAX_PLATFORMS="cpu",
         XLA_FLAGS=xla_flags,
         PYTHONPATH=os.pathsep.join([str(REPO / "src"), env.get("PYTHONPATH", "")]),
     )
+    return env
+
+
+def _last_json(stdout: str) -> tuple[dict, str]:
+    return json.loads(stdout.strip().splitlines()[-1]), stdout
+
+
+def run_benchmark(xla_flags: str, script: str, *args: str) -> tuple[dict, str]:
+    """Run benchmarks/<script> --tiny as a script in its own process (see ``_env``); returns (its last line as
+    JSON, its whole stdout)."""
     done = subprocess.run(
         [sys.executable, f"benchmarks/{script}", "--tiny", *args],
         cwd=REPO,
-        env=env,
+        env=_env(xla_flags),
         capture_output=True,
         text=True,
         timeout=1800,
     )
     assert done.returncode == 0, done.stderr[-4000:]
-    return json.loads(done.stdout.strip().splitlines()[-1]), done.stdout
+    return _last_json(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory, single_device_xla_flags) -> tuple[dict, pathlib.Path]:
+    """bench_infer_gpu, bench_rtc_gpu, bench_train_gpu and bench_train_e2e --tiny with the tests' arguments, one
+    after another in one process (``run_benchmarks.py``, environment of ``_env``): ({script: {rc, stdout,
+    error}}, the folder of their files)."""
+    tmp = tmp_path_factory.mktemp("benchmarks")
+    jobs = [
+        ["bench_infer_gpu.py", ["--calls", "20", "--iters", "3", "--warmup", "1", "--unroll", "2"]],
+        [
+            "bench_rtc_gpu.py",
+            [
+                *("--iters", "3", "--warmup", "1", "--delay", "1", "--execute", "2"),
+                "--out",
+                str(tmp / "rtc.json"),
+            ],
+        ],
+        [
+            "bench_train_gpu.py",
+            [
+                *("--batch", "2", "--iters", "2", "--warmup", "1"),
+                *("--remat-policy", "dots_with_no_batch_dims_saveable", "--attention", "einsum"),
+            ],
+        ],
+        ["bench_train_e2e.py", ["--data-dir", str(tmp / "data")]],
+    ]
+    (tmp / "jobs.json").write_text(json.dumps(jobs))
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "tests" / "benchmarks" / "run_benchmarks.py"),
+            tmp / "out.json",
+            tmp / "jobs.json",
+        ],
+        cwd=REPO,
+        env=_env(single_device_xla_flags),
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    return json.loads((tmp / "out.json").read_text()), tmp
+
+
+def shared_benchmark(one_process, script: str) -> tuple[dict, str]:
+    """``script``'s run in ``one_process``: (its last line as JSON, its whole stdout)."""
+    results, _ = one_process
+    assert script in results, f"{script} did not run; the ones that did: {sorted(results)}"
+    res = results[script]
+    assert res["rc"] == 0, res["error"][-4000:]
+    return _last_json(res["stdout"])
 
 
 def _check_sampler_result(res: dict, batch: int, steps: int = 10) -> None:
@@ -75,20 +142,9 @@ def test_bench_sample_gpu_tiny_splits_the_sampler_and_summarises_the_trace(tmp_p
 
 
 @pytest.mark.slow
-def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(single_device_xla_flags):
+def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(one_process):
     """The benchmark's default path (the FLOP count included), and the pieces it times compute infer's actions."""
-    out, _ = run_benchmark(
-        single_device_xla_flags,
-        "bench_infer_gpu.py",
-        "--calls",
-        "20",
-        "--iters",
-        "3",
-        "--warmup",
-        "1",
-        "--unroll",
-        "2",
-    )
+    out, _ = shared_benchmark(one_process, "bench_infer_gpu.py")
     assert out["finite"] is True and out["num_compiled"] == 1 and out["calls"] == 20
     assert out["unroll"] == 2 and out["precompute"] is True and out["num_steps"] == 10
     assert out["infer"]["median_ms"] >= out["model_median_ms"] > 0  # per call, infer's time holds the model's
@@ -118,21 +174,8 @@ def test_bench_infer_gpu_tiny_times_infer_and_the_split_sampler(single_device_xl
 
 
 @pytest.mark.slow
-def test_bench_train_gpu_tiny_takes_a_remat_policy(single_device_xla_flags):
-    out, _ = run_benchmark(
-        single_device_xla_flags,
-        "bench_train_gpu.py",
-        "--batch",
-        "2",
-        "--iters",
-        "2",
-        "--warmup",
-        "1",
-        "--remat-policy",
-        "dots_with_no_batch_dims_saveable",
-        "--attention",
-        "einsum",
-    )
+def test_bench_train_gpu_tiny_takes_a_remat_policy(one_process):
+    out, _ = shared_benchmark(one_process, "bench_train_gpu.py")  # --batch 2 --remat-policy dots_with_no_...
     assert out["remat"] == "dots_with_no_batch_dims_saveable" and out["attention"] == "einsum"
     assert out["loss"] == out["loss"] and out["loss"] > 0
     med_s = out["median_ms"] / 1e3
@@ -143,10 +186,9 @@ def test_bench_train_gpu_tiny_takes_a_remat_policy(single_device_xla_flags):
 
 
 @pytest.mark.slow
-def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path, single_device_xla_flags):
-    out, text = run_benchmark(
-        single_device_xla_flags, "bench_train_e2e.py", "--data-dir", str(tmp_path / "data")
-    )
+def test_bench_train_e2e_tiny_runs_the_real_trainer(one_process):
+    out, text = shared_benchmark(one_process, "bench_train_e2e.py")  # --data-dir <tmp>/data
+    tmp_path = one_process[1]
     assert out["config"] == "ftp1_toy (tiny)" and out["global_batch"] == 2 and out["horizon"] == 32
     assert out["e2e"]["steps"] == 4 and out["step_only"]["steps"] == 4
     for phase in ("e2e", "step_only"):
@@ -161,13 +203,11 @@ def test_bench_train_e2e_tiny_runs_the_real_trainer(tmp_path, single_device_xla_
 
 
 @pytest.mark.slow
-def test_bench_rtc_gpu_tiny_times_plain_guided_and_prefix_sampling(tmp_path, single_device_xla_flags):
-    path = tmp_path / "rtc.json"
-    out, text = run_benchmark(
-        single_device_xla_flags,
-        "bench_rtc_gpu.py",
-        *("--iters", "3", "--warmup", "1", "--delay", "1", "--execute", "2", "--out", str(path)),
-    )
+def test_bench_rtc_gpu_tiny_times_plain_guided_and_prefix_sampling(one_process):
+    out, text = shared_benchmark(
+        one_process, "bench_rtc_gpu.py"
+    )  # --delay 1 --execute 2 --out <tmp>/rtc.json
+    path = one_process[1] / "rtc.json"
     assert json.loads(path.read_text()) == out
     assert out["preset"] == "ftp1_debug" and out["batch"] == 1 and out["frozen_rows"] == 2
     assert out["overlap_rows"] == out["horizon"] - 2

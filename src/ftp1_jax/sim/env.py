@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from ftp1_jax.sim import camera
 from ftp1_jax.sim import scene
@@ -182,6 +181,8 @@ class SimEnv:
         self._calib = dict(config.calibration)
         self._boxes = camera.visual_boxes(self.mj_model)
         if self.backend == "mjx":
+            from mujoco import mjx  # here, not at the top: importing MJX costs about a second a process
+
             self.mjx_model = mjx.put_model(self.mj_model)
             self._data0 = mjx.make_data(self.mjx_model)
             self._step = jax.jit(jax.vmap(self._step_one))
@@ -238,6 +239,8 @@ class SimEnv:
         return sens, priv
 
     def _step_one(self, ov, d, ctrl, ft_bias, key):
+        from mujoco import mjx
+
         m = self._model(ov)
         d = d.replace(ctrl=ctrl)
 

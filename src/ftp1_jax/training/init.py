@@ -94,13 +94,16 @@ def create_state(
     decay = _optimizer.weight_decay_mask(abs_trainable, config.optimizer)
     tx = _optimizer.adamw(config.optimizer, schedule, decay)
 
-    def init_params():
-        _, params, rest = _split(factory(nnx.Rngs(config.seed)))
+    def init_params(key: jax.Array):
+        _, params, rest = _split(factory(nnx.Rngs(key)))
         return store_frozen(params, trainable, frozen_dtype), rest
 
     with jax.set_mesh(mesh):
         rest_sh = jax.tree.map(lambda _: NamedSharding(mesh, P()), abs_rest)
-        params, rest = jax.jit(init_params, out_shardings=(_sharding.named(mesh, specs), rest_sh))()
+        # The seed's key is an argument, not a constant of the program: runs that differ only in their seed
+        # share one compiled init (nnx.Rngs(seed) makes this same key, so the parameters are the same bits).
+        key = jax.random.key(config.seed)
+        params, rest = jax.jit(init_params, out_shardings=(_sharding.named(mesh, specs), rest_sh))(key)
     spec = _domain_step.StepSpec(
         graphdef=graphdef,
         rest=rest,
