@@ -3,6 +3,7 @@ and bad configurations are clear errors."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 from flax import nnx
@@ -10,7 +11,6 @@ from flax import nnx
 from ftp1_jax.models import lora
 from ftp1_jax.models.config import ModelConfig
 from ftp1_jax.models.config import get_model_config
-from ftp1_jax.models.loading import create_model
 from ftp1_jax.models.loading import model_from_params
 from ftp1_jax.models.loading import random_params
 from ftp1_jax.models.observation import observation_from_batch
@@ -36,10 +36,11 @@ def batch():
 @pytest.fixture(scope="module")
 def fresh_factors():
     """The adapters of a freshly initialised LoRA model (the modules' own initialisers, in one jitted init rather
-    than op by op: eager NNX init compiles every small op on its own), flat."""
-    model = create_model(LORA, seed=3)
-    flat = params_io.flatten(nnx.to_pure_dict(nnx.state(model, lora.LoRAParam)))
-    return {p: np.asarray(v) for p, v in flat.items()}
+    than op by op: eager NNX init compiles every small op on its own), flat. The jitted init returns the adapters
+    only, so XLA drops the base weights' initialisers (most of the compile time); the adapters' initialisers and
+    keys are those of the whole model's init (``create_model(LORA, seed=3)``)."""
+    state = jax.jit(lambda: nnx.state(LORA.create(nnx.Rngs(3)), lora.LoRAParam))()
+    return {p: np.asarray(v) for p, v in params_io.flatten(nnx.to_pure_dict(state)).items()}
 
 
 def test_adapters_sit_beside_the_selected_weights_only():

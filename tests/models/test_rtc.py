@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -14,6 +15,7 @@ from test_vla import _obs
 
 from ftp1_jax.models import rtc as rtc_lib
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import param_shapes
 from ftp1_jax.models.loading import random_model
 from ftp1_jax.models.vla import euler_times
 from ftp1_jax.models.vla import masked_mse
@@ -24,6 +26,13 @@ from ftp1_jax.models.vla import sample_flow_time
 def model_and_cfg(request):
     cfg = get_model_config(request.param)
     return random_model(cfg, seed=1), cfg
+
+
+@functools.partial(nnx.jit, static_argnames="num_steps")
+def _sample(model, obs, noise, num_steps):
+    """The model's sampler without a previous chunk: noise [B, AH, AD] -> actions [B, AH, AD]. The model is an
+    argument, so the tests that sample one model config with one step count share the compiled program."""
+    return model.sample_actions(None, obs, num_steps=num_steps, noise=noise)
 
 
 def _plain_sampler(model, obs, noise, num_steps):
@@ -87,7 +96,7 @@ def test_guided_sampling_freezes_the_delay_rows_and_pulls_the_overlap(model_and_
         lambda o, n, p: model.sample_actions(None, o, num_steps=10, noise=n, prev=p, rtc=settings)
     )
     out = np.asarray(sample(obs, noise, prev))
-    plain = np.asarray(jax.jit(lambda o, n: model.sample_actions(None, o, num_steps=10, noise=n))(obs, noise))
+    plain = np.asarray(_sample(model, obs, noise, 10))
     y = np.asarray(prev.actions)
     np.testing.assert_array_equal(out[:, :delay], y[:, :delay])  # frozen rows reproduced exactly
     assert np.all(np.isfinite(out))
@@ -126,14 +135,18 @@ def test_prefix_mode_needs_a_prefix_trained_model(model_and_cfg):
     model, cfg = model_and_cfg
     obs = _obs(cfg)
     noise = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
-    with pytest.raises(ValueError, match="rtc_prefix"):
-        model.sample_actions(
-            None,
-            obs,
-            num_steps=2,
-            noise=noise,
-            prev=_prev(cfg, 2, 2, 4),
-            rtc=rtc_lib.RTCSettings(mode="prefix"),
+    with pytest.raises(
+        ValueError, match="rtc_prefix"
+    ):  # traced only (the check is at trace time): no compile
+        jax.eval_shape(
+            lambda: model.sample_actions(
+                None,
+                obs,
+                num_steps=2,
+                noise=noise,
+                prev=_prev(cfg, 2, 2, 4),
+                rtc=rtc_lib.RTCSettings(mode="prefix"),
+            )
         )
 
 
@@ -149,8 +162,7 @@ def test_rtc_prefix_config_is_validated():
 def test_training_time_prefix_loss_and_sampler(k):
     cfg = dataclasses.replace(get_model_config("pi05_debug"), rtc_prefix=3, train_flow_samples=k)
     model = random_model(cfg, seed=1)
-    plain_params = nnx.state(random_model(get_model_config("pi05_debug"), seed=1), nnx.Param)
-    n_plain = sum(x.size for x in jax.tree.leaves(plain_params))
+    n_plain = sum(math.prod(s.shape) for s in param_shapes(get_model_config("pi05_debug")).values())
     n_rtc = sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
     assert n_rtc == n_plain + cfg.action_expert.width  # the prefix marker only
     obs, b, h, a = _obs(cfg), 2, cfg.action_horizon, cfg.action_dim
@@ -164,13 +176,14 @@ def test_training_time_prefix_loss_and_sampler(k):
     noise = jax.random.normal(noise_rng, (k, b, h, a)).reshape(k * b, h, a)
     time = sample_flow_time(time_rng, (k, b)).reshape(-1)
     tiled = jax.tree.map(lambda x: jnp.concatenate([x] * k), obs)
-    sq = jax.jit(lambda: model.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time, prefix))()
+    flow_loss = nnx.jit(lambda m, n: m.flow_loss(tiled, jnp.concatenate([actions] * k), n, time, prefix))
+    sq = flow_loss(model, noise)
     keep = (jnp.arange(h)[None] >= prefix[:, None])[..., None]
     assert 0 < int(jnp.sum(prefix)) < k * b * 3  # the draw covers a spread of prefix lengths
     assert loss == pytest.approx(float(masked_mse(sq, keep)), rel=2e-4)
     # the prefix rows of x_t are the actions: noise there changes no error of the rows the loss keeps
     noisy = noise.at[:, :1].add(3.0)
-    sq2 = jax.jit(lambda: model.flow_loss(tiled, jnp.concatenate([actions] * k), noisy, time, prefix))()
+    sq2 = flow_loss(model, noisy)  # the same compiled program
     for i in np.flatnonzero(np.asarray(prefix) >= 1):
         p = int(prefix[i])
         np.testing.assert_allclose(np.asarray(sq2)[i, p:], np.asarray(sq)[i, p:], rtol=1e-4, atol=1e-5)
@@ -184,5 +197,5 @@ def test_training_time_prefix_loss_and_sampler(k):
     z = jax.random.normal(jax.random.key(9), (b, h, a))
     out = np.asarray(sample(obs, z, prev))
     np.testing.assert_array_equal(out[:, :3], np.asarray(prev.actions)[:, :3])
-    plain = np.asarray(jax.jit(lambda o, n: model.sample_actions(None, o, num_steps=4, noise=n))(obs, z))
+    plain = np.asarray(_sample(model, obs, z, 4))
     assert np.abs(out[:, 3:] - plain[:, 3:]).max() > 1e-4

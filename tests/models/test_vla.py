@@ -25,6 +25,21 @@ def _obs(cfg, b=2, seed=0):
     return fake_obs(cfg, b, seed, prompt_lengths=(5, 3), camera_masks=missing)
 
 
+# The model is an argument (not closed over), so each of these compiles once per model config and is shared by the
+# tests that use it (the fixture's models, and other models of the same config).
+@nnx.jit
+def _velocity_full(model, obs, x_t, t):
+    """The joint forward pass: x_t [B, AH, AD], t [B] -> v [B, AH, AD]."""
+    return model.velocity_full(obs, x_t, t)
+
+
+@nnx.jit
+def _velocity_cached(model, obs, x_t, t):
+    """The prefix (and tactile) KV cache filled once, then the action expert alone: x_t [B, AH, AD], t [B] -> v."""
+    cache, cached = model.fill_cache(obs)
+    return model.velocity_cached(obs, cache, cached, x_t, t)
+
+
 @pytest.fixture(scope="module", params=["pi05_debug", "pi0_debug"])
 def model_and_cfg(request):
     cfg = get_model_config(request.param)
@@ -36,13 +51,7 @@ def test_cached_velocity_equals_full_forward(model_and_cfg):
     obs = _obs(cfg)
     x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
     t = jnp.array([0.3, 0.8])
-
-    @jax.jit
-    def both(obs, x_t, t):
-        cache, cached = model.fill_cache(obs)
-        return model.velocity_full(obs, x_t, t), model.velocity_cached(obs, cache, cached, x_t, t)
-
-    full, cached = both(obs, x_t, t)
+    full, cached = _velocity_full(model, obs, x_t, t), _velocity_cached(model, obs, x_t, t)
     np.testing.assert_allclose(cached, full, atol=2e-5)
     assert float(jnp.abs(full).max()) > 1e-3  # not trivially zero
 
@@ -55,9 +64,8 @@ def test_sampler_equals_uncached_euler_loop(model_and_cfg):
         obs, noise
     )
     x, t = noise, 1.0
-    full = jax.jit(model.velocity_full)
     for _ in range(4):
-        x = x + (-0.25) * full(obs, x, jnp.full((2,), t, jnp.float32))
+        x = x + (-0.25) * _velocity_full(model, obs, x, jnp.full((2,), t, jnp.float32))
         t -= 0.25
     np.testing.assert_allclose(sampled, x, atol=5e-5)
 
@@ -68,7 +76,8 @@ def test_precomputed_conditioning_and_unroll_keep_the_numbers(model_and_cfg):
     model, cfg = model_and_cfg
     obs = _obs(cfg)
     noise = jax.random.normal(jax.random.key(5), (2, cfg.action_horizon, cfg.action_dim))
-    ref, pre, per_step, unrolled, unroll2 = sampler_variants(model, obs, noise, 10)
+    steps = 5  # odd: unroll=2 leaves a remainder step
+    ref, pre, per_step, unrolled, unroll2 = sampler_variants(model, obs, noise, steps)
     scale = float(np.abs(ref).max())
     assert scale > 0.1
     np.testing.assert_allclose(per_step, ref, rtol=0, atol=1e-6 * scale)
@@ -78,10 +87,10 @@ def test_precomputed_conditioning_and_unroll_keep_the_numbers(model_and_cfg):
     if (
         cfg.uses_adarms
     ):  # the precomputed path really skips the in-loop conditioning: its modulations are used
-        times = euler_times(10)
+        times = euler_times(steps)
         mods = jax.jit(lambda o: model.step_modulations(o, times))(obs)
-        assert mods.layers.shape == (cfg.action_expert.depth, 10, 2, 2, 3 * cfg.action_expert.width)
-        assert mods.final.shape == (10, 2, 3 * cfg.action_expert.width)
+        assert mods.layers.shape == (cfg.action_expert.depth, steps, 2, 2, 3 * cfg.action_expert.width)
+        assert mods.final.shape == (steps, 2, 3 * cfg.action_expert.width)
         cond = jax.jit(lambda o: model.time_condition(o, jnp.full((2,), times[3])))(obs)
         norm = model.llm.final_norms["action"]
         np.testing.assert_allclose(
@@ -110,7 +119,6 @@ def test_prefix_output_ignores_suffix_and_padding(model_and_cfg):
     """A token's output does not change when a key it must not see changes (layout as data)."""
     model, cfg = model_and_cfg
     obs = _obs(cfg)
-    prefix = model.embed_prefix(obs)
 
     def prefix_out(obs, x_t):
         prefix = model.embed_prefix(obs)
@@ -122,20 +130,21 @@ def test_prefix_output_ignores_suffix_and_padding(model_and_cfg):
         outs, _ = model.llm(
             [prefix.tokens, suffix.tokens], attention.positions_from_valid(full.valid), mask, [None, cond]
         )
-        return outs[0], outs[1]
+        return outs[0], outs[1], prefix.valid
 
     f = jax.jit(prefix_out)
     x1 = jnp.zeros((2, cfg.action_horizon, cfg.action_dim))
     x2 = x1 + 3.0
-    p1, s1 = f(obs, x1)
-    p2, s2 = f(obs, x2)
-    valid = np.asarray(prefix.valid)
+    p1, s1, valid = f(obs, x1)
+    p2, s2, _ = f(obs, x2)
+    valid = np.asarray(valid)
+    assert valid.any() and not valid.all()  # the prompts' padding is in the prefix
     np.testing.assert_allclose(np.asarray(p1)[valid], np.asarray(p2)[valid], atol=1e-6)
     assert float(jnp.abs(s1 - s2).max()) > 1e-3  # the suffix does see its own change
     # Changing padded prompt ids (invalid keys) changes no valid output.
     padded = ~np.asarray(obs.tokenized_prompt_mask)
     other = jnp.where(padded, 7, obs.tokenized_prompt)
-    p3, s3 = f(dataclasses.replace(obs, tokenized_prompt=other), x1)
+    p3, s3, _ = f(dataclasses.replace(obs, tokenized_prompt=other), x1)
     np.testing.assert_allclose(np.asarray(p3)[valid], np.asarray(p1)[valid], atol=1e-6)
     np.testing.assert_allclose(s3, s1, atol=1e-6)
 
@@ -189,16 +198,20 @@ def test_flow_samples_share_one_prefix_pass(model_and_cfg):
     tiled = jax.tree.map(lambda x: jnp.concatenate([x] * k), obs)
 
     def shared(m):
-        return jnp.mean(m.shared_prefix_flow_loss(obs, actions, noise, time))
+        errors = m.shared_prefix_flow_loss(obs, actions, noise, time)
+        return jnp.mean(errors), errors
 
     def joint(m):
-        return jnp.mean(m.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time))
+        errors = m.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time)
+        return jnp.mean(errors), errors
 
-    errors = jax.jit(lambda: model.shared_prefix_flow_loss(obs, actions, noise, time))()
-    joint_errors = jax.jit(lambda: model.flow_loss(tiled, jnp.concatenate([actions] * k), noise, time))()
+    @nnx.jit
+    def both(m):  # the errors come out of the gradients' forward passes: one compiled program for the test
+        return tuple(nnx.value_and_grad(f, has_aux=True)(m) for f in (shared, joint))
+
+    ((loss_s, errors), grad_s), ((loss_j, joint_errors), grad_j) = both(model)
     assert errors.shape == (k, b, *shape)
     np.testing.assert_allclose(errors.reshape(k * b, *shape), joint_errors, rtol=1e-4, atol=1e-5)
-    (loss_s, grad_s), (loss_j, grad_j) = (nnx.jit(nnx.value_and_grad(f))(model) for f in (shared, joint))
     assert float(loss_s) == pytest.approx(float(loss_j), rel=1e-5)
     flat_s, flat_j = jax.tree.leaves(nnx.state(grad_s)), jax.tree.leaves(nnx.state(grad_j))
     assert len(flat_s) == len(flat_j) > 0
@@ -249,8 +262,8 @@ def test_fused_attention_path_equals_einsum():
     obs = _obs(cfg)
     x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
     t = jnp.array([0.3, 0.8])
-    a = jax.jit(ref.velocity_full)(obs, x_t, t)
-    b = jax.jit(fused.velocity_full)(obs, x_t, t)
+    a = _velocity_full(ref, obs, x_t, t)  # compiled already for pi05_debug by the tests above (when they ran)
+    b = _velocity_full(fused, obs, x_t, t)
     np.testing.assert_allclose(b, a, atol=1e-5)
     with pytest.raises(ValueError, match="attention_impl"):
         model_from_params(cfg.replace(attention_impl="flash"), params)
@@ -268,17 +281,8 @@ def test_adarms_state_input_gives_pi05_the_ftp1_state_encoder():
     moved = dataclasses.replace(obs, state=obs.state + 1.0)
     x_t = jax.random.normal(jax.random.key(0), (2, cfg.action_horizon, cfg.action_dim))
     t = jnp.array([0.3, 0.8])
-
-    @jax.jit
-    def velocities(obs, moved):
-        cache, cached = model.fill_cache(obs)
-        return (
-            model.velocity_full(obs, x_t, t),
-            model.velocity_cached(obs, cache, cached, x_t, t),
-            model.velocity_full(moved, x_t, t),
-        )
-
-    full, cached, other = velocities(obs, moved)
+    full, cached = _velocity_full(model, obs, x_t, t), _velocity_cached(model, obs, x_t, t)
+    other = _velocity_full(model, moved, x_t, t)
     np.testing.assert_allclose(cached, full, atol=2e-5)
     assert float(jnp.abs(other - full).max()) > 1e-4  # the state reaches the actions
 

@@ -27,7 +27,8 @@ from ftp1_jax.data.zarr_io import ZarrEpisodeReader
 from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models.batch import make_tokenizer
 from ftp1_jax.models.config import get_model_config
-from ftp1_jax.models.loading import create_model
+from ftp1_jax.models.loading import model_from_params
+from ftp1_jax.models.loading import random_params
 from ftp1_jax.policies.policy import Policy
 from ftp1_jax.sim import api
 from ftp1_jax.sim import oracle
@@ -39,6 +40,8 @@ from ftp1_jax.sim import train_eval
 B = 4
 TASK = "lift_can"
 H = 16
+# The gel pads as the model sees them: rendered at 16 px (``tactile_size``), resized to 32 px.
+PAD = (32, 32)
 
 
 @pytest.fixture(scope="module")
@@ -119,8 +122,8 @@ def _toy_cfg():
     sensors = tuple(
         TactileSensor(n, tactile.sensor_type(n), tuple(s))
         for n, s in (
-            ("SimGelSight", (32, 32, 3)),
-            ("SimOptical2", (32, 32, 3)),
+            ("SimGelSight", (*PAD, 3)),
+            ("SimOptical2", (*PAD, 3)),
             ("SimTaxel4x4x3", (4, 4, 3)),
             ("SimTaxel12x32", (12, 32)),
             ("SimWristFT", (6,)),
@@ -136,9 +139,11 @@ def _toy_cfg():
 
 
 def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
+    """A ``Policy`` of the toy model for the oracle, which uses only its transforms: the weights are numpy
+    draws (``random_params``), which skips compiling the model's initialisers."""
     cfg = _toy_cfg()
     return Policy(
-        create_model(cfg, seed=0),
+        model_from_params(cfg, random_params(cfg, seed=0)),
         stats,
         domain=data_cfg.domains[0].name,
         robot="sim",
@@ -149,14 +154,12 @@ def _toy_policy(data_cfg: DataConfig, stats) -> Policy:
 
 def test_oracle_through_the_policy_transforms_succeeds(sim, demos, tmp_path):
     domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
-    data_cfg = DataConfig(
-        domains=(domain,), action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32)
-    )
+    data_cfg = DataConfig(domains=(domain,), action_horizon=H, image_size=(32, 32), tactile_image_size=PAD)
     data_cfg = dataclasses.replace(data_cfg, norm_stats_dir=str(tmp_path))
     compute_norm_stats(data_cfg, tmp_path)
     stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
     policy = _toy_policy(data_cfg, stats)
-    spec = SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32))
+    spec = SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=PAD)
     source = DomainSource(domain, spec, stats, load_images=False)
     orc = oracle.OraclePolicy(policy, source, replan_every=8)
     res = api.evaluate(orc, TASK, tactile.SENSOR_NAMES, episodes=B, seed=0, batch_size=B, sim=sim, image_size=32,
@@ -170,14 +173,14 @@ def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path
         domains=(domain,),
         action_horizon=H,
         image_size=(32, 32),
-        tactile_image_size=(32, 32),
+        tactile_image_size=PAD,
         norm_stats_dir=str(tmp_path),
     )
     compute_norm_stats(data_cfg, tmp_path)
     stats = load_stats_for(data_cfg, data_cfg.domains)[domain.name]
     source = DomainSource(
         domain,
-        SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=(32, 32)),
+        SampleSpec(action_horizon=H, image_size=(32, 32), tactile_image_size=PAD),
         stats,
         load_images=False,
     )
@@ -189,7 +192,13 @@ def test_oracle_names_a_state_the_pipeline_did_not_train_on(sim, demos, tmp_path
 
 @pytest.fixture(scope="module")
 def trained_run(demos, tmp_path_factory):
-    """A toy FTP-1 trained for 2 steps on the demos, evaluating itself in the simulator after each step."""
+    """A toy FTP-1 trained for 2 steps on the demos, evaluating itself in the simulator after each step.
+
+    What this file tests is the evaluation and serving of a run, not learning, so the run is cheap to compile:
+    it starts from numpy-drawn weights (``random_params``, as the oracle's policy; the modules' jitted
+    initialisers cost ~20 s of compile on a CPU) and trains only the action head (``init.trainable``: the
+    backward pass, and the step's compile, shrink to about a quarter; the export is the EMA of the head
+    joined with the frozen rest)."""
     from ftp1_jax.training import train
     from ftp1_jax.training.config import get_config
 
@@ -201,8 +210,12 @@ def trained_run(demos, tmp_path_factory):
             "num_train_steps": "2",
             "schedule.warmup_steps": "1",
             "batch_size": "8",
+            "init.trainable": "^action_out_proj/",
             "eval.every": "1",
             "eval.episodes": "2",
+            # one env at a time, as the served rollout below runs: its sensing, camera and sampling programs
+            # are then these, read back from the compilation cache instead of compiled again
+            "eval.batch_size": "1",
             "eval.image_size": "32",
             "eval.tactile_size": "16",
             "eval.sensor": ",".join(tactile.SENSOR_NAMES),
@@ -212,11 +225,18 @@ def trained_run(demos, tmp_path_factory):
     domain = DomainConfig(name=f"Sim_{TASK}", path=str(demos))
     data_cfg = dataclasses.replace(
         cfg.data, domains=(domain,), norm_stats_dir=str(tmp_path / "stats"), image_size=(32, 32),
-        tactile_image_size=(32, 32),
+        tactile_image_size=PAD,
     )  # fmt: skip
     compute_norm_stats(data_cfg, tmp_path / "stats")
-    cfg = dataclasses.replace(cfg, data=data_cfg, model=_toy_cfg())
-    return train.main(cfg, evaluator_factory=train_eval.SimEvaluator), tmp_path / "run"
+    model_cfg = _toy_cfg()
+    params = random_params(model_cfg, seed=0)
+    cfg = dataclasses.replace(cfg, data=data_cfg, model=model_cfg)
+    result = train.main(
+        cfg,
+        model_factory=lambda rngs: model_from_params(model_cfg, params),
+        evaluator_factory=train_eval.SimEvaluator,
+    )
+    return result, tmp_path / "run"
 
 
 def test_training_writes_the_learning_curve(trained_run):

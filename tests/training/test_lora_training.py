@@ -1,5 +1,6 @@
 """LoRA in the trainer: which parameters train (adapters + `init.trainable`), frozen ones stay bit-identical in
-their storage dtype, gradients reach every adapter, and the host-side batch check names wrong layouts."""
+their storage dtype, gradients reach every adapter, parameters given (by init checkpoints) are taken and only the
+others initialised, and the host-side batch check names wrong layouts."""
 
 from __future__ import annotations
 
@@ -15,8 +16,11 @@ from ftp1_jax.embodiment.schema import TactileSensor
 from ftp1_jax.models import lora
 from ftp1_jax.models.batch import check_batch_fits_model
 from ftp1_jax.models.config import get_model_config
+from ftp1_jax.models.loading import random_params
 from ftp1_jax.shared import params_io
 from ftp1_jax.testing.fakes import fake_batch
+from ftp1_jax.testing.toy_model import ToyDataConfig
+from ftp1_jax.testing.toy_model import ToyModelConfig
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import domain_step
 from ftp1_jax.training import init as train_init
@@ -48,10 +52,26 @@ def test_trainable_mask_selects_adapters_and_patterns_and_freeze_wins():
         train_init.trainable_mask(params, (), ("^img/",), adapters)
 
 
+# The base (non-adapter) weights: random, every path alive (numpy draws, models.loading.random_params).
+BASE_WEIGHTS = random_params(MODEL.without_lora(), seed=0)
+
+
 def _live_model(rngs):
-    """The LoRA model with its adaRMS gates opened (a fresh model's are zero, which would cut the action expert off
-    from attention, so no gradient could reach the VLM or the tactile branch; a released checkpoint's are not)."""
+    """The LoRA model, its adapters from the modules' own initialisers (A random, B = 0), its base weights
+    BASE_WEIGHTS (the trainer's jitted init then drops the base initialisers, most of its compile time), with its
+    adaRMS gates opened (a fresh model's are zero, which would cut the action expert off from attention, so no
+    gradient could reach the VLM or the tactile branch; a released checkpoint's are not)."""
     model = MODEL.create(rngs)
+    params = nnx.state(model, nnx.Param)
+    flat = params_io.flatten(nnx.to_pure_dict(params))
+    assert set(flat) - set(BASE_WEIGHTS) == {p for p in flat if lora.is_adapter_path(p)}
+    nnx.replace_by_pure_dict(
+        params,
+        params_io.unflatten(
+            {p: jax.numpy.asarray(BASE_WEIGHTS[p]) if p in BASE_WEIGHTS else v for p, v in flat.items()}
+        ),
+    )
+    nnx.update(model, params)
     for path, node in nnx.iter_graph(model):
         if isinstance(node, nnx.Linear) and "modulation" in path:
             node.bias[...] = jax.numpy.full(node.bias.shape, 0.5)
@@ -111,6 +131,45 @@ def test_gradients_reach_every_adapter(lora_step):
             np.testing.assert_array_equal(after[p], before[p], err_msg=p)
     moved = [p for p in optimized if p.startswith("tactile/encoders/") and np.any(after[p] != before[p])]
     assert len(moved) > 10, "the trainable tactile encoders did not move"
+
+
+def test_given_params_are_taken_and_only_the_others_initialised():
+    """create_state(given=...) (the trainer's path for init checkpoints): the given parameters as they are, asked
+    for in their storage dtype; the others with the values a whole-model init gives them; the optimizer state
+    built around the result."""
+    base = _config.get_config("ftp1_toy", section_types={"model": ToyModelConfig, "data": ToyDataConfig})
+    cfg = dataclasses.replace(
+        base,
+        init=dataclasses.replace(base.init, trainable=("^head/",)),
+        sharding=dataclasses.replace(base.sharding, frozen_dtype="bfloat16"),
+    )
+    model = ToyModelConfig(action_dim=5, action_horizon=2, width=16)
+    mesh = sharding.make_mesh(cfg.sharding)
+    _, whole = train_init.create_state(model.create, cfg, mesh)
+    asked = {}
+
+    def given(stored):
+        asked.update(params_io.flatten(stored, sep="/"))
+        return {p: np.full(s.shape, 0.5, s.dtype) for p, s in asked.items() if not p.startswith("head/")}
+
+    _, state = train_init.create_state(model.create, cfg, mesh, given=given)
+    flat, whole_flat = (params_io.flatten(s.params, sep="/") for s in (state, whole))
+    assert set(flat) == set(whole_flat) == set(asked) and len(flat) > 2
+    for p, v in flat.items():
+        assert v.dtype == asked[p].dtype == whole_flat[p].dtype, p
+        if p.startswith("head/"):  # initialised: trainable, float32, the whole init's values
+            assert v.dtype == np.float32
+            np.testing.assert_array_equal(v, whole_flat[p], err_msg=p)
+        else:  # given: frozen, asked for in bfloat16
+            assert v.dtype == jax.numpy.bfloat16
+            np.testing.assert_array_equal(v, np.full(v.shape, 0.5, v.dtype), err_msg=p)
+    assert float(np.abs(flat["head/kernel"]).max()) > 0
+    assert set(params_io.flatten(state.opt_state["mu"], sep="/")) == {
+        p for p in flat if p.startswith("head/")
+    }
+    if state.ema is not None:
+        for p, v in params_io.flatten(state.ema, sep="/").items():
+            np.testing.assert_array_equal(v, flat[p], err_msg=p)
 
 
 def test_batch_check_names_layout_and_sensor_mismatches():

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-pytestmark = pytest.mark.slow  # a subprocess that generates the toy data and trains 24 steps on 8 devices
+pytestmark = pytest.mark.slow  # a subprocess that generates the toy data and trains 12 steps on 8 devices
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -21,9 +21,9 @@ def test_scripts_train_ftp1_toy_loss_falls(tmp_path):
         "scripts/train.py",
         "--config=ftp1_toy",
         f"--checkpoint_dir={run}",
-        "--num_train_steps=24",
-        "--logging.log_interval=6",
-        "--checkpoint.save_interval=24",
+        "--num_train_steps=12",  # the config's 10 warmup steps and 2 of decay
+        "--logging.log_interval=3",
+        "--checkpoint.save_interval=12",
     ]
     done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]

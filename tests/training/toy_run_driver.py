@@ -32,6 +32,8 @@ OVERRIDES = {
     "model.width": "16",
     "schedule.warmup_steps": "1",
     "num_train_steps": str(TOTAL_STEPS),
+    # pinned, so that the longer runs of the full-disk tests share this run's schedule and compiled step
+    "schedule.decay_steps": str(TOTAL_STEPS),
     "checkpoint.save_interval": "2",
     "optimizer.ema_decay": "0.9",
     "logging.log_interval": "1",

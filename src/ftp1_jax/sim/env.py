@@ -267,7 +267,10 @@ class SimEnv:
             if v.shape[0] != b:
                 raise ValueError(f"SimEnv.reset: overrides[{k!r}] has batch {v.shape[0]}, expected {b}")
         if self.backend == "mjx":
-            return ov, jax.vmap(lambda q: self._data0.replace(qpos=q))(jnp.asarray(qpos))
+            # qpos committed to the device the rest of the state lives on, as the step's outputs are: an
+            # uncommitted qpos would give the first step another input signature, compiled a second time.
+            q = jax.device_put(qpos, self._data0.qpos.sharding)
+            return ov, jax.vmap(lambda q: self._data0.replace(qpos=q))(q)
         ov_np = {k: np.asarray(v) for k, v in ov.items()}  # the float32 values MJX would see
         models, datas = [], []
         for i in range(b):

@@ -88,8 +88,10 @@ NUM_STEPS = 10
 
 
 @jax.jit
-def _compute(model, obs: Observation, g: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    """Every reference array of one batch except the wrapper path (names as in ``outputs.npz``)."""
+def _compute(model, obs: Observation, raw_obs: Observation, g: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Every reference array of one batch (names as in ``outputs.npz``) but the wrapper's unnormalised actions:
+    ``obs`` the model inputs, ``raw_obs`` the wrapper's (its sample is ``wrapper/actions_norm``). One compiled
+    program for both paths: they share their weight-only work, which XLA then compiles once."""
     b = g["actions"].shape[0]
     out = {
         f"tactile/{k}": v for k, v in ftp1_tactile.tactile_intermediates(model.tactile, obs.tactile).items()
@@ -132,12 +134,10 @@ def _compute(model, obs: Observation, g: dict[str, jax.Array]) -> dict[str, jax.
     out["sample/actions"] = model.sample_actions(
         jax.random.key(0), obs, num_steps=NUM_STEPS, noise=g["sample_noise"]
     )
+    out["wrapper/actions_norm"] = model.sample_actions(
+        jax.random.key(0), raw_obs, num_steps=NUM_STEPS, noise=g["sample_noise"]
+    )
     return out
-
-
-@jax.jit
-def _sample(model, obs: Observation, noise: jax.Array) -> jax.Array:
-    return model.sample_actions(jax.random.key(0), obs, num_steps=NUM_STEPS, noise=noise)
 
 
 def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
@@ -174,8 +174,6 @@ def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
                 "sample_noise",
             )
         }
-
-        result.update({f"{name}/{k}": np.asarray(v) for k, v in _compute(model, obs, g).items()})
         stats = norm_lib.load_domain_stats(
             ckpt / "normalization",
             batch["domain"],
@@ -184,9 +182,9 @@ def run(fixture: pathlib.Path, out: pathlib.Path) -> dict[str, np.ndarray]:
             norm_type=train_cfg.get("norm_type", "zscore"),
         )
         raw_obs = batch_observation(inputs, name, batch, raw=True, stats=stats)
-        normed = np.asarray(_sample(model, raw_obs, g["sample_noise"]))
+        result.update({f"{name}/{k}": np.asarray(v) for k, v in _compute(model, obs, raw_obs, g).items()})
+        normed = result[f"{name}/wrapper/actions_norm"]
         denorm = norm_lib.unnormalize({"actions": normed.astype(np.float64)}, stats)["actions"]
-        result[f"{name}/wrapper/actions_norm"] = normed
         result[f"{name}/wrapper/actions_denorm"] = np.asarray(denorm, np.float32)
         if "constants/fourier_scaling_factor_f32" not in result:
             bank = model.tactile.config

@@ -74,14 +74,25 @@ def store_frozen(params: dict[str, Any], trainable: Mapping[str, Any], dtype: An
     return params_io.unflatten({k: v if mask[k] else v.astype(dtype) for k, v in flat.items()}, sep="/")
 
 
+# given(params) -> {"a/b/c": array}: parameters taken as they are instead of initialised (see create_state).
+GivenParams = Callable[[dict[str, Any]], Mapping[str, Any]]
+
+
 def create_state(
     factory: ModelFactory,
     config: TrainConfig,
     mesh: Mesh,
     loss_fn: _domain_step.LossFn = _domain_step.default_loss,
+    given: GivenParams | None = None,
 ) -> tuple[_domain_step.StepSpec, _state.TrainState]:
     """Create the model's parameters directly in their at-rest sharding and the optimizer/EMA state.
-    `loss_fn(model, rng, local_batch) -> scalar` is what each device differentiates."""
+    `loss_fn(model, rng, local_batch) -> scalar` is what each device differentiates.
+
+    `given(params)` (optional; params: the nested ShapeDtypeStructs of the parameters in their storage dtypes)
+    returns {slash path: array of that shape and dtype} for parameters to take as they are (the `init`
+    checkpoints'); only the others are initialised: the jitted init returns just those, so XLA drops the given
+    ones' initialisers (on CPU most of the init's compile time, when a checkpoint gives most of the model). The
+    initialised ones get the values that initialising the whole model gives them."""
     abstract = nnx.eval_shape(lambda: factory(nnx.Rngs(config.seed)))
     graphdef, abs_params, abs_rest = _split(abstract)
     specs = _sharding.param_specs(abs_params, mesh, config.sharding)
@@ -93,17 +104,25 @@ def create_state(
     schedule = _optimizer.make_schedule(config.schedule, config.num_train_steps)
     decay = _optimizer.weight_decay_mask(abs_trainable, config.optimizer)
     tx = _optimizer.adamw(config.optimizer, schedule, decay)
+    stored = jax.eval_shape(lambda p: store_frozen(p, trainable, frozen_dtype), abs_params)
+    taken = dict(given(stored)) if given is not None else {}
+    flat_shardings = params_io.flatten(_sharding.named(mesh, specs), sep="/")
 
     def init_params(key: jax.Array):
         _, params, rest = _split(factory(nnx.Rngs(key)))
-        return store_frozen(params, trainable, frozen_dtype), rest
+        flat = params_io.flatten(store_frozen(params, trainable, frozen_dtype), sep="/")
+        return {p: v for p, v in flat.items() if p not in taken}, rest
 
     with jax.set_mesh(mesh):
         rest_sh = jax.tree.map(lambda _: NamedSharding(mesh, P()), abs_rest)
+        fresh_sh = {p: sh for p, sh in flat_shardings.items() if p not in taken}
         # The seed's key is an argument, not a constant of the program: runs that differ only in their seed
         # share one compiled init (nnx.Rngs(seed) makes this same key, so the parameters are the same bits).
         key = jax.random.key(config.seed)
-        params, rest = jax.jit(init_params, out_shardings=(_sharding.named(mesh, specs), rest_sh))(key)
+        fresh, rest = jax.jit(init_params, out_shardings=(fresh_sh, rest_sh))(key)
+    params = params_io.unflatten(
+        fresh | {p: jax.device_put(v, flat_shardings[p]) for p, v in taken.items()}, sep="/"
+    )
     spec = _domain_step.StepSpec(
         graphdef=graphdef,
         rest=rest,

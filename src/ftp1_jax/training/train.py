@@ -133,12 +133,23 @@ def _check_batch_fits_model(config: _config.TrainConfig, host_batch: dict[str, A
         model_batch.check_batch_fits_model(host_batch, config.model)
 
 
-def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
+def _pretrained_params(config: _config.TrainConfig, params: dict[str, Any]) -> dict[str, np.ndarray]:
+    """{slash path: numpy array} of the parameters the `init` checkpoints give (`weights.merge_pretrained` against
+    `params`, nested arrays or ShapeDtypeStructs in their storage dtypes); empty when `init` names none."""
     sources = _weights.load_sources(config.init, config.model)
     if not sources:
-        return state
-    taken, fresh = _weights.merge_pretrained(state.params, sources, config.init)
+        return {}
+    taken, fresh = _weights.merge_pretrained(params, sources, config.init)
     log.info("init: %d params from checkpoints, %d fresh", len(taken), len(fresh))
+    return taken
+
+
+def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
+    """`state` (step 0) with the `init` checkpoints' parameters put in and fresh optimizer state: what `main` gets
+    by passing them to `create_state` (which then initialises only the others)."""
+    taken = _pretrained_params(config, state.params)
+    if not taken:
+        return state
     flat = params_io.flatten(state.params, sep="/")
     shardings = params_io.flatten(_sharding.named(mesh, spec.specs), sep="/")
     for path, value in taken.items():
@@ -291,13 +302,13 @@ def main(
         if not resuming:  # check the data against the model before anything is compiled
             first_batch = next(data_it)
             _check_batch_fits_model(config, first_batch)
-        spec, state = _init.create_state(model_factory, config, mesh, loss_fn)
+        # a fresh run takes the init checkpoints' parameters as given: only the others are initialised
+        given = None if resuming else functools.partial(_pretrained_params, config)
+        spec, state = _init.create_state(model_factory, config, mesh, loss_fn, given)
         if resuming:
             state, data_state, _ = ckpt.restore(state)
             data_it.set_state(data_state)
             log.info("resumed %s at step %d", run_dir, int(state.step))
-        else:
-            state = _load_initial_weights(config, spec, state, mesh)
     except BaseException:
         ckpt.close()
         raise
