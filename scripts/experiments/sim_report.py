@@ -25,7 +25,7 @@ EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
 CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
-# The one-call GPU runs (configs/experiments/sim_research.toml, gpu0/gpu1/gpu2): title, tasks, arms.
+# The one-call GPU runs (configs/experiments/sim_research.toml, gpu0-gpu3): title, tasks, arms.
 GPU_TABLES = (
     (
         "GPU, six tasks, 9 runs in one call (batch 64, 2,500 steps planned)",
@@ -41,6 +41,11 @@ GPU_TABLES = (
         "GPU, lift_can + wipe_board, 6 runs in one call (batch 64, 2,000 steps)",
         ("lift_can", "wipe_board"),
         ("gpu2_pi05", "gpu2_ftp_pi05"),
+    ),
+    (
+        "GPU, lift_can at CPU scale (toy recipe), 3 runs in one call (batch 16, 4,000 steps planned)",
+        ("lift_can",),
+        ("gpu3_lift_tactile_vla",),
     ),
 )
 CPU_EXP2_ARMS = (

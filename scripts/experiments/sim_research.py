@@ -249,11 +249,18 @@ def _device_line() -> str:
     return f"{jax.default_backend()}:{getattr(d, 'device_kind', d.platform)} x{jax.device_count()}"
 
 
-def _git_commit() -> str:
-    try:
+def _git_commit(repo: pathlib.Path = REPO) -> str:
+    """The commit of the checkout at ``repo``, with ``-dirty`` when tracked files differ from it (a copied working tree, as the
+    accelerator machine's, keeps an older ``.git``: its HEAD alone would name code that did not run)."""
+
+    def git(*args: str) -> str:
         return subprocess.run(
-            ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+            ["git", "-C", str(repo), *args], capture_output=True, text=True, check=True
         ).stdout.strip()
+
+    try:
+        head = git("rev-parse", "HEAD")
+        return head + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 

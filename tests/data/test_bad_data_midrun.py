@@ -98,4 +98,4 @@ def test_a_batch_with_no_good_sample_is_an_error_even_when_skipping(tmp_path):
     bad = sorted(_bad_indices(src))
     it = DomainBatchIterator([src], batch_size=2, seed=0, on_bad_sample="skip")
     with pytest.raises(DataError, match=r"every sample of a batch is bad \(domain=D, indices=\["):
-        it._load([(0, bad[:2])])
+        it._loader([(0, bad[:2])])

@@ -250,3 +250,33 @@ def test_on_device_tactile_batch_gives_the_host_observation(toy_config):
             checked_gripper = True
             assert np.abs(np.asarray(want[key].values)[rows]).max() > 0.1  # real normalised images compared
     assert checked_gripper
+
+
+def _all_arrays(batches: list[dict]) -> list[dict[str, np.ndarray]]:
+    return [{k: np.asarray(v) for k, v in b.items()} for b in batches]
+
+
+def test_worker_processes_give_the_same_batches_and_resume(light_sources):
+    """num_workers > 0 builds the batches in Grain worker processes: every array of every batch equals the in-process
+    iterator's, across an epoch's end, after a restored state and after close()."""
+    plain = DomainBatchIterator(light_sources, batch_size=2, seed=9, local_devices=2)
+    pooled = DomainBatchIterator(
+        light_sources, batch_size=2, seed=9, local_devices=2, num_workers=2, prefetch=1
+    )
+    start = dict(plain.get_state(), step=plain.steps_per_epoch - 2)  # the replay crosses into epoch 1
+    plain.set_state(start)
+    pooled.set_state(start)
+    for _ in range(4):
+        a, b = _all_arrays(next(plain)), _all_arrays(next(pooled))
+        assert [sorted(x) for x in a] == [sorted(x) for x in b]
+        for x, y in zip(a, b, strict=True):
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+    assert pooled.get_state() == plain.get_state() and pooled.get_state()["epoch"] == 1
+    pooled.close()  # the workers stop; the next batch starts new ones where the iterator stood
+    a, b = next(plain)[0], next(pooled)[0]
+    np.testing.assert_array_equal(a["data_index"], b["data_index"])
+    np.testing.assert_array_equal(a["actions"], b["actions"])
+    pooled.close()
+    with pytest.raises(ValueError, match="num_workers"):
+        DomainBatchIterator(light_sources, batch_size=2, seed=9, num_workers=-1)

@@ -212,3 +212,23 @@ def test_report_cpu_experiment_2_table_takes_the_unseen_baselines(tmp_path):
     rows = [line for line in lines[title:] if line.startswith("| expert ")]
     assert rows and "0.99 (" in rows[0] and "0.70" not in rows[0]  # the lift_can cell alone
     assert "- lift_can: cpu_exp2_ftp1_n20 > cpu_exp2_ftp_pi05_n20 outside the intervals" in lines
+
+
+def test_the_recorded_commit_says_when_the_tree_differs_from_it(tmp_path):
+    """A result names the commit that ran, marked ``-dirty`` when tracked files were changed after it (the
+    accelerator machine gets a copied working tree whose ``.git`` is older than its files)."""
+    driver = _load("sim_research", DRIVER)
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    (tmp_path / "a.txt").write_text("one\n")
+    subprocess.run([*git, "add", "a.txt"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "one"], check=True)
+    head = subprocess.run(
+        [*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert driver._git_commit(tmp_path) == head
+    (tmp_path / "untracked.txt").write_text("not part of the tree\n")
+    assert driver._git_commit(tmp_path) == head
+    (tmp_path / "a.txt").write_text("two\n")
+    assert driver._git_commit(tmp_path) == f"{head}-dirty"
+    assert driver._git_commit(tmp_path / "not_a_repo") == "unknown"

@@ -199,3 +199,10 @@ def test_default_section_types_point_at_the_owners():
     }
     resolved = _config.resolve_section_types(SECTIONS)
     assert resolved["model"] is ToyModelConfig
+
+
+def test_data_workers_are_a_dotted_override_and_bad_counts_are_refused():
+    cfg = _config.get_config("ftp1_toy_sim", {"data.num_workers": "3"})
+    assert cfg.data.num_workers == 3 and _config.get_config("ftp1_toy_sim").data.num_workers == 0
+    with pytest.raises(ValueError, match=r"DataConfig\.num_workers must be an int >= 0, found -1"):
+        _config.get_config("ftp1_toy_sim", {"data.num_workers": "-1"})

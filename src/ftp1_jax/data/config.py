@@ -107,6 +107,9 @@ class DataConfig:
     seed: int = 42
     tactile_images_on_device: bool = True
     num_read_threads: int = 0
+    # >0: that many Grain worker processes build the batches (each its own interpreter: the example building
+    # is Python and holds the GIL, so threads do not scale it). 0: in the training process.
+    num_workers: int = 0
     # decoded time-chunks kept per zarr array and reader (an LRU). The default suits streaming large data;
     # a small dataset sampled at random (the sim quickstart) decodes each chunk once with a few hundred.
     cache_chunks: int = 4
@@ -124,6 +127,10 @@ class DataConfig:
             raise ValueError(
                 f"DataConfig.norm_mode must be 'all', 'joint' or 'none', found {self.norm_mode!r}"
             )
+        for name in ("num_read_threads", "num_workers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"DataConfig.{name} must be an int >= 0, found {value!r}")
         if not isinstance(self.cache_chunks, int) or self.cache_chunks < 1:
             raise ValueError(f"DataConfig.cache_chunks must be an int >= 1, found {self.cache_chunks!r}")
         if self.on_bad_sample not in ("raise", "skip"):

@@ -44,6 +44,10 @@ class StackedBatchIterator:
     def set_state(self, state: dict[str, Any]) -> None:
         self.inner.set_state(state)
 
+    def close(self) -> None:
+        """Stop the inner iterator's read-ahead (its worker processes, when ``data.num_workers > 0``)."""
+        self.inner.close()
+
     def norm_stats(self) -> dict[str, Any]:
         """{norm_domain: [per-domain stats JSON, shared stats JSON]} (FTP-1 format), for checkpoints/exports."""
         out: dict[str, Any] = {}

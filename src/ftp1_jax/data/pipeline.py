@@ -17,6 +17,10 @@ Different devices may hold different domains with different key sets, which is w
 ``get_state()`` is a JSON-able dict ``{"epoch", "step", "seed", "world", "entries", "skipped", ...}``;
 ``set_state`` resumes at exactly the next batch the saved iterator would have produced.
 
+``num_workers > 0`` builds the batches in that many Grain worker processes (``mp_prefetch``), which read them back
+in order: the same batches as in process (the example building holds the GIL, so threads do not scale it).
+``close()`` stops the workers or threads.
+
 A sample that raises ``DataError`` (a corrupt chunk, NaN, a bad key; the message names dataset, file, key,
 episode and step) stops the iterator, unless ``on_bad_sample="skip"``: then it is logged, left out, its row
 is filled by cycling the batch's good samples (as FTP-1 fills a short tail), and ``skipped_samples`` counts
@@ -110,56 +114,16 @@ class _StepSource:
         return [self.plan[base + j] for j in range(self.local)]
 
 
-class DomainBatchIterator(Iterator[list[dict]]):
-    """Iterator of per-step lists of one-domain device batches (see the module docstring)."""
+class _BatchLoader:
+    """Step assignment -> (one collated batch per local device, samples skipped); see the module docstring.
+    A small picklable object (the sources and the bad-sample rule), so Grain worker processes can run it."""
 
-    def __init__(
-        self,
-        sources: Sequence[DomainSource],
-        *,
-        batch_size: int,
-        seed: int,
-        process_index: int = 0,
-        process_count: int = 1,
-        local_devices: int = 1,
-        num_threads: int = 0,
-        prefetch: int = 2,
-        on_bad_sample: str = "raise",
-    ):
-        if on_bad_sample not in ("raise", "skip"):
-            raise ValueError(f"on_bad_sample must be 'raise' or 'skip', found {on_bad_sample!r}")
-        if batch_size < 1 or local_devices < 1 or process_count < 1 or not 0 <= process_index < process_count:
-            raise ValueError(
-                f"bad iterator layout: batch_size={batch_size}, local_devices={local_devices}, "
-                f"process_index={process_index}, process_count={process_count}"
-            )
+    def __init__(self, sources: Sequence[DomainSource], on_bad_sample: str):
         self.sources = list(sources)
         self.grain_sources = [grain.MapDataset.source(s) for s in self.sources]
-        self.lengths = [len(s) for s in self.sources]
-        if not any(self.lengths):
-            raise DataError("no samples in any domain")
-        self.batch_size = batch_size
-        self.seed = seed
-        self.local = local_devices
-        self.world = process_count * local_devices
-        self.first_slot = process_index * local_devices
-        self.num_threads = num_threads
-        self.prefetch = prefetch
         self.on_bad_sample = on_bad_sample
-        self.skipped_samples = 0  # samples left out under on_bad_sample="skip", over the whole run
-        self.epoch = 0
-        self.step = 0
-        self._it: Iterator | None = None
-        nb = len(epoch_batches(self.lengths, batch_size, seed, 0))
-        if nb < self.world:
-            raise DataError(f"an epoch has {nb} batches of {batch_size}, fewer than the {self.world} devices")
 
-    @property
-    def steps_per_epoch(self) -> int:
-        return len(epoch_batches(self.lengths, self.batch_size, self.seed, self.epoch)) // self.world
-
-    def _load(self, assignment: list[tuple[int, list[int]]]) -> tuple[list[dict], int]:
-        """(one collated batch per local device, samples skipped); see the module docstring."""
+    def __call__(self, assignment: list[tuple[int, list[int]]]) -> tuple[list[dict], int]:
         out, skipped = [], 0
         for entry, idx in assignment:
             src = self.grain_sources[entry]
@@ -183,11 +147,76 @@ class DomainBatchIterator(Iterator[list[dict]]):
             out.append(collate(samples, where=f"domain={name}, indices={idx}"))
         return out, skipped
 
+
+class DomainBatchIterator(Iterator[list[dict]]):
+    """Iterator of per-step lists of one-domain device batches (see the module docstring)."""
+
+    def __init__(
+        self,
+        sources: Sequence[DomainSource],
+        *,
+        batch_size: int,
+        seed: int,
+        process_index: int = 0,
+        process_count: int = 1,
+        local_devices: int = 1,
+        num_threads: int = 0,
+        num_workers: int = 0,
+        prefetch: int = 2,
+        on_bad_sample: str = "raise",
+    ):
+        if on_bad_sample not in ("raise", "skip"):
+            raise ValueError(f"on_bad_sample must be 'raise' or 'skip', found {on_bad_sample!r}")
+        if batch_size < 1 or local_devices < 1 or process_count < 1 or not 0 <= process_index < process_count:
+            raise ValueError(
+                f"bad iterator layout: batch_size={batch_size}, local_devices={local_devices}, "
+                f"process_index={process_index}, process_count={process_count}"
+            )
+        if num_threads < 0 or num_workers < 0:
+            raise ValueError(
+                f"num_threads and num_workers must be >= 0, found {num_threads} and {num_workers}"
+            )
+        self.sources = list(sources)
+        self._loader = _BatchLoader(self.sources, on_bad_sample)
+        self.lengths = [len(s) for s in self.sources]
+        if not any(self.lengths):
+            raise DataError("no samples in any domain")
+        self.batch_size = batch_size
+        self.seed = seed
+        self.local = local_devices
+        self.world = process_count * local_devices
+        self.first_slot = process_index * local_devices
+        self.num_threads = num_threads
+        self.num_workers = num_workers
+        self.prefetch = prefetch
+        self.on_bad_sample = on_bad_sample
+        self.skipped_samples = 0  # samples left out under on_bad_sample="skip", over the whole run
+        self.epoch = 0
+        self.step = 0
+        self._it: Iterator | None = None
+        nb = len(epoch_batches(self.lengths, batch_size, seed, 0))
+        if nb < self.world:
+            raise DataError(f"an epoch has {nb} batches of {batch_size}, fewer than the {self.world} devices")
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return len(epoch_batches(self.lengths, self.batch_size, self.seed, self.epoch)) // self.world
+
     def _start(self) -> None:
         plan = epoch_batches(self.lengths, self.batch_size, self.seed, self.epoch)
         ds = grain.MapDataset.source(_StepSource(plan, self.world, self.first_slot, self.local))
-        ds = ds[self.step :].map(self._load)
-        if self.num_threads > 0:
+        ds = ds[self.step :].map(self._loader)
+        if self.num_workers > 0:
+            # Worker w builds the batches w, w + n, ...; the iterator reads them back in order, so the batches are
+            # the in-process ones. Each epoch (and each set_state) starts fresh workers.
+            opts = grain.ReadOptions(
+                num_threads=max(1, self.num_threads), prefetch_buffer_size=max(1, self.prefetch)
+            )
+            mp = grain.MultiprocessingOptions(
+                num_workers=self.num_workers, per_worker_buffer_size=max(1, self.prefetch)
+            )
+            self._it = iter(ds.to_iter_dataset(read_options=opts).mp_prefetch(mp))
+        elif self.num_threads > 0:
             opts = grain.ReadOptions(num_threads=self.num_threads, prefetch_buffer_size=max(1, self.prefetch))
             self._it = iter(ds.to_iter_dataset(read_options=opts))
         else:  # in the calling thread; iter(MapDataset) would start Grain's default 16-thread read-ahead
@@ -200,13 +229,19 @@ class DomainBatchIterator(Iterator[list[dict]]):
             try:
                 batch, skipped = next(self._it)
             except StopIteration:
+                self.close()
                 self.epoch += 1
                 self.step = 0
-                self._it = None
                 continue
             self.step += 1
             self.skipped_samples += skipped
             return batch
+
+    def close(self) -> None:
+        """Stop the read-ahead (worker processes and their shared memory, or threads); ``next`` starts it again."""
+        it, self._it = self._it, None
+        if callable(getattr(it, "close", None)):
+            it.close()
 
     def get_state(self) -> dict[str, Any]:
         """JSON-able position: the next ``next()`` after ``set_state`` of this dict yields the same batch."""
@@ -233,7 +268,7 @@ class DomainBatchIterator(Iterator[list[dict]]):
                 )
         self.epoch, self.step = int(state["epoch"]), int(state["step"])
         self.skipped_samples = int(state.get("skipped", 0))  # absent in states saved before it was counted
-        self._it = None
+        self.close()
 
 
 def make_sources(
@@ -284,6 +319,7 @@ def make_domain_batch_iterator(
         process_count=process_count,
         local_devices=local_devices,
         num_threads=data_config.num_read_threads,
+        num_workers=data_config.num_workers,
         prefetch=data_config.prefetch,
         on_bad_sample=data_config.on_bad_sample,
     )

@@ -36,6 +36,9 @@ class BatchLayout:
 
 
 class BatchIterator(Protocol):
+    """What the trainer draws its batches from. An iterator may also have ``close()`` (worker processes, threads):
+    the trainer calls it when the run ends."""
+
     def __next__(self) -> dict[str, np.ndarray]: ...
 
     def get_state(self) -> dict[str, Any]: ...

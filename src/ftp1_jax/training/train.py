@@ -144,6 +144,12 @@ def _pretrained_params(config: _config.TrainConfig, params: dict[str, Any]) -> d
     return taken
 
 
+def _close(data_it: Any) -> None:
+    """Stop a batch iterator's read-ahead (its worker processes, when data.num_workers > 0), where it has one."""
+    if callable(getattr(data_it, "close", None)):
+        data_it.close()
+
+
 def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
     """`state` (step 0) with the `init` checkpoints' parameters put in and fresh optimizer state: what `main` gets
     by passing them to `create_state` (which then initialises only the others)."""
@@ -311,6 +317,7 @@ def main(
             log.info("resumed %s at step %d", run_dir, int(state.step))
     except BaseException:
         ckpt.close()
+        _close(data_it)
         raise
     start = int(state.step)
     total = config.num_train_steps
@@ -407,4 +414,5 @@ def main(
     finally:
         logger.close()
         ckpt.close()
+        _close(data_it)
     return {"run_dir": run_dir, "final_step": int(state.step), "records": records, "evals": evals}
