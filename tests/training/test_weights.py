@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -63,7 +65,7 @@ def test_finetune_starts_from_a_params_export(tmp_path):
     model = ToyModelConfig(action_dim=5, action_horizon=2, width=16)
     cfg = _config.get_config("ftp1_toy", {"seed": "1"}, section_types=sections)
     mesh = _sharding.make_mesh(cfg.sharding)
-    spec, donor = _init.create_state(model.create, cfg, mesh)
+    _, donor = _init.create_state(model.create, cfg, mesh)
     shifted = jax.tree.map(lambda p: p + 1.0, donor.params)
     _checkpoints.export_params(tmp_path / "export", shifted, {"config": {}}, step=5)
     ft = _config.get_config(
@@ -71,8 +73,11 @@ def test_finetune_starts_from_a_params_export(tmp_path):
         {"init.ftp1_checkpoint": str(tmp_path / "export"), "init.reinit": "^head/"},
         section_types=sections,
     )
-    spec, state = _init.create_state(model.create, ft, mesh)
-    loaded = _train._load_initial_weights(ft, spec, state, mesh)
+    _, state = _init.create_state(model.create, ft, mesh)  # every parameter initialised
+    # as train.main starts a fresh run: the checkpoint's parameters given, only the others initialised
+    _, loaded = _init.create_state(
+        model.create, ft, mesh, given=functools.partial(_train._pretrained_params, ft)
+    )
     assert np.array_equal(
         np.asarray(loaded.params["hidden"]["kernel"]), np.asarray(shifted["hidden"]["kernel"])
     )

@@ -18,7 +18,6 @@ from ftp1_jax.data import loader as _loader
 from ftp1_jax.data.config import DataConfig
 from ftp1_jax.data.errors import DataError
 from ftp1_jax.models import lora as _lora
-from ftp1_jax.shared import params_io
 from ftp1_jax.training import checkpoints as _checkpoints
 from ftp1_jax.training import config as _config
 from ftp1_jax.training import data_iface as _data
@@ -148,19 +147,6 @@ def _close(data_it: Any) -> None:
     """Stop a batch iterator's read-ahead (its worker processes, when data.num_workers > 0), where it has one."""
     if callable(getattr(data_it, "close", None)):
         data_it.close()
-
-
-def _load_initial_weights(config, spec, state, mesh) -> _state.TrainState:
-    """`state` (step 0) with the `init` checkpoints' parameters put in and fresh optimizer state: what `main` gets
-    by passing them to `create_state` (which then initialises only the others)."""
-    taken = _pretrained_params(config, state.params)
-    if not taken:
-        return state
-    flat = params_io.flatten(state.params, sep="/")
-    shardings = params_io.flatten(_sharding.named(mesh, spec.specs), sep="/")
-    for path, value in taken.items():
-        flat[path] = jax.device_put(value, shardings[path])
-    return _init.init_optimizer(spec, mesh, params_io.unflatten(flat, sep="/"), state.rng)
 
 
 def _device_arrays(host_batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], list[str]]:
