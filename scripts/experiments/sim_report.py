@@ -24,7 +24,7 @@ SIX_TASKS = ("insert_hole", "insert_tube", "pull_out_key", "lift_can", "put_bott
 EXP1_ARMS = ("exp1_pi05", "exp1_tactile_vla", "exp1_ftp_pi05", "exp1_ftp1")
 EXP2_ARMS = ("exp2_ftp1", "exp2_ftp_pi05", "exp2_ntp1")
 EXP2_DEMOS = (20, 50)
-CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05")
+CPU_ARMS = ("cpu_lift_pi05", "cpu_lift_tactile_vla", "cpu_lift_ftp_pi05", "cpu_lift_ftp1")
 # The one-call GPU runs (configs/experiments/sim_research.toml, gpu0-gpu3): title, tasks, arms.
 GPU_TABLES = (
     (
@@ -48,12 +48,11 @@ GPU_TABLES = (
         ("gpu3_lift_tactile_vla",),
     ),
 )
-CPU_EXP2_ARMS = (
-    "cpu_exp2_ftp1_n20",
-    "cpu_exp2_ftp1_backbone_n20",
-    "cpu_exp2_ntp1_n20",
-    "cpu_exp2_ftp_pi05_n20",
-)
+# Experiment 2 at CPU scale, by demonstrations of the unseen sensor: its arms.
+CPU_EXP2_ARMS = {
+    20: ("cpu_exp2_ftp1_n20", "cpu_exp2_ftp1_backbone_n20", "cpu_exp2_ntp1_n20", "cpu_exp2_ftp_pi05_n20"),
+    50: ("cpu_exp2_ftp1_n50", "cpu_exp2_ntp1_n50"),
+}
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -247,16 +246,18 @@ def report(results: pathlib.Path, plots: pathlib.Path | None) -> tuple[list[str]
         if len(cpu) > 1:
             lines += ["Differences outside the intervals:", *differences(cpu, ["lift_can"]), ""]
         summary["cpu_lift"] = cpu
-    cpu2 = {a: pool(arm_records(res, a)) for a in CPU_EXP2_ARMS if arm_records(res, a)}
-    if cpu2:
+    for demos, arms in CPU_EXP2_ARMS.items():
+        cpu2 = {a: pool(arm_records(res, a)) for a in arms if arm_records(res, a)}
+        if not cpu2:
+            continue
         lines += table(
             {**cpu2, **task_rows(baseline_rows(res, "unseen"), ["lift_can"])},
             ["lift_can"],
-            "Experiment 2 at CPU scale: lift_can with SimOptical2 pads (unseen in pretraining), 20 demonstrations",
+            f"Experiment 2 at CPU scale: lift_can with SimOptical2 pads (unseen in pretraining), {demos} demonstrations",
         )
         if len(cpu2) > 1:
             lines += ["Differences outside the intervals:", *differences(cpu2, ["lift_can"]), ""]
-        summary["cpu_exp2"] = cpu2
+        summary.setdefault("cpu_exp2", {}).update(cpu2)
     exp2 = {}
     unseen = ["lift_can", "pull_out_key", "insert_hole"]
     for n in EXP2_DEMOS:
