@@ -34,19 +34,24 @@ def _last_json(stdout: str) -> tuple[dict, str]:
     return json.loads(stdout.strip().splitlines()[-1]), stdout
 
 
-def run_benchmark(xla_flags: str, script: str, *args: str) -> tuple[dict, str]:
-    """Run benchmarks/<script> --tiny as a script in its own process (see ``_env``); returns (its last line as
-    JSON, its whole stdout)."""
+def _python(xla_flags: str, *argv: str | pathlib.Path, timeout: int) -> str:
+    """``python *argv`` in the checkout with the environment of ``_env``; asserts it succeeds, returns its stdout."""
     done = subprocess.run(
-        [sys.executable, f"benchmarks/{script}", "--tiny", *args],
+        [sys.executable, *map(str, argv)],
         cwd=REPO,
         env=_env(xla_flags),
         capture_output=True,
         text=True,
-        timeout=1800,
+        timeout=timeout,
     )
     assert done.returncode == 0, done.stderr[-4000:]
-    return _last_json(done.stdout)
+    return done.stdout
+
+
+def run_benchmark(xla_flags: str, script: str, *args: str) -> tuple[dict, str]:
+    """Run benchmarks/<script> --tiny as a script in its own process (see ``_env``); returns (its last line as
+    JSON, its whole stdout)."""
+    return _last_json(_python(xla_flags, f"benchmarks/{script}", "--tiny", *args, timeout=1800))
 
 
 @pytest.fixture(scope="module")
@@ -75,20 +80,8 @@ def one_process(tmp_path_factory, single_device_xla_flags) -> tuple[dict, pathli
         ["bench_train_e2e.py", ["--data-dir", str(tmp / "data")]],
     ]
     (tmp / "jobs.json").write_text(json.dumps(jobs))
-    done = subprocess.run(
-        [
-            sys.executable,
-            str(REPO / "tests" / "benchmarks" / "run_benchmarks.py"),
-            tmp / "out.json",
-            tmp / "jobs.json",
-        ],
-        cwd=REPO,
-        env=_env(single_device_xla_flags),
-        capture_output=True,
-        text=True,
-        timeout=3600,
-    )
-    assert done.returncode == 0, done.stderr[-4000:]
+    runner = REPO / "tests" / "benchmarks" / "run_benchmarks.py"
+    _python(single_device_xla_flags, runner, tmp / "out.json", tmp / "jobs.json", timeout=3600)
     return json.loads((tmp / "out.json").read_text()), tmp
 
 
